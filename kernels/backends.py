@@ -21,12 +21,17 @@ from typing import Any
 
 from kernels.runtime import BackendUnavailable
 
-BACKENDS = ("numpy",)
+BACKENDS = ("numpy", "taichi", "opencl")
 
 # operation -> backend -> "module:function"
 OPERATIONS: dict[str, dict[str, str]] = {
     "search_stack": {
         "numpy": "kernels.geometric:search_stack",
+    },
+    "mrf_solve": {
+        "numpy": "kernels.mrf:solve",
+        "taichi": "kernels.mrf_taichi:solve",
+        "opencl": "kernels.mrf_opencl:solve",
     },
 }
 
@@ -57,7 +62,8 @@ class Backend:
         return self.operation(op)
 
     def describe(self) -> dict[str, Any]:
-        module = importlib.import_module(OPERATIONS["search_stack"][self.name].split(":")[0])
+        table = next(t for t in OPERATIONS.values() if self.name in t)
+        module = importlib.import_module(table[self.name].split(":")[0])
         describe = getattr(module, "describe", None)
         if describe is None:
             import numpy as np
