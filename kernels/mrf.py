@@ -78,10 +78,10 @@ class MRFParams:
     """Parameters of the MRF method (defaults tuned on rendered stacks, see README)."""
 
     levels: int = 64
-    window_radius: int = 1
-    smoothness: float = 20.0  # λ, nats per px² of Δσ difference
-    truncation: float = 1.0  # T, px² of Δσ difference where a step starts to cost a flat λT
-    edge_scale: float = 0.0  # line-field cue strength s; 0 switches it off
+    window_radius: int = 0
+    smoothness: float = 12.0  # λ, nats per px² of Δσ difference
+    truncation: float = 0.5  # T, px² of Δσ difference where a step starts to cost a flat λT
+    edge_scale: float = 5.0  # line-field cue strength s; 0 switches it off
     optimizer: str = "icm"
     iterations: int = 30  # ICM: sweeps at most; SA: annealing sweeps
     quench: int = 10  # SA: ICM sweeps at most after annealing
@@ -129,11 +129,27 @@ def halo(bank: BlurBank, params: MRFParams) -> int:
     """Pixels a tile must read beyond its edge so that it equals the whole-image result.
 
     The data term reads ``bank.halo + R`` pixels. A red-black sweep moves information at most
-    two pixels (red reads black, then black reads the new red), so ``S`` sweeps reach ``2S``;
-    the sub-label step reads one more and the relaxation and confidence ``relax`` more.
+    two pixels of its level (red reads black, then black reads the new red), so ``S`` sweeps on
+    pyramid level ``k`` reach ``2^k (2S + 1)`` fine pixels, the ``+1`` for the block a coarse
+    pixel averages; the sub-label step reads one more pixel, the relaxation and the confidence
+    ``relax`` more. Rounded up to a multiple of ``2^(scales−1)``, so that the coarse grids of a
+    tile line up with the whole image's.
     """
-    return (bank.halo + params.window_radius + 2 * params.total_sweeps + 1
-            + params.relax)
+    sweeps = params.total_sweeps
+    reach = bank.halo + params.window_radius + 1 + params.relax
+    reach += sum((2 * sweeps + 1) << k for k in range(params.scales))
+    align = 1 << (params.scales - 1)
+    return -(-reach // align) * align
+
+
+def pyramid_scales(shape: tuple[int, int], scales: int, min_side: int = 16) -> int:
+    """How many pyramid levels an image of ``shape`` gets: at most ``scales``, and the coarsest
+    no shorter than ``min_side``. Decide it once per image, so that every tile uses the same."""
+    n, side = 1, min(shape)
+    while n < scales and side >= 2 * min_side:
+        side = -(-side // 2)
+        n += 1
+    return n
 
 
 # --- the model -----------------------------------------------------------------------------
@@ -190,8 +206,9 @@ def data_volume(
 
 def quantize(x: NDArray, scale: float, limit: int) -> IntArray:
     """Non-negative energies in nats to integers (``scale`` per nat), clipped to ``limit``."""
-    q = np.rint(np.clip(np.asarray(x, np.float64) * scale, 0, limit))
-    return q.astype(np.int32)
+    q = np.asarray(x, np.float64) * scale
+    np.clip(q, 0, limit, out=q)
+    return np.rint(q, out=q).astype(np.int32)
 
 
 def pairwise_table(delta_sigma: NDArray[np.float64], smoothness: float,
@@ -238,7 +255,8 @@ def build_model(
     The model's ``d`` is shifted by its per-pixel minimum, which changes neither the MAP nor any
     conditional; the returned nats are not.
     """
-    nats = np.asarray(phi, np.float64) / (2.0 * _noise_var(noise_sigma) * params.window_area)
+    nats = np.asarray(phi, np.float32) * np.float32(
+        1.0 / (2.0 * _noise_var(noise_sigma) * params.window_area))
     shifted = nats - nats.min(axis=-1, keepdims=True)
     wx, wy = edge_weights(guide, contrast, params.edge_scale)
     model = LabelModel(delta_sigma, quantize(shifted, ENERGY_SCALE, DATA_MAX),
@@ -255,7 +273,7 @@ def _noise_var(noise_sigma: float) -> float:
 
 
 def energy(model: LabelModel, labels: IntArray) -> int:
-    """``E(l)`` in quanta (divide by ``ENERGY_SCALE`` for nats), exactly as the optimisers see it."""
+    """``E(l)`` in quanta (``ENERGY_SCALE`` per nat), exactly as the optimisers see it."""
     lab = np.asarray(labels).astype(np.intp)
     d = np.take_along_axis(model.data, lab[..., None], -1)[..., 0]
     pw = model.pairwise.astype(np.int64)
@@ -497,10 +515,10 @@ def coarser(model: LabelModel) -> LabelModel:
                       (wx >> 2).astype(np.int32), (wy >> 2).astype(np.int32))
 
 
-def pyramid(model: LabelModel, scales: int, min_side: int = 8) -> list[LabelModel]:
-    """``[finest, …, coarsest]``: at most ``scales`` models, none shorter than ``min_side``."""
+def pyramid(model: LabelModel, scales: int) -> list[LabelModel]:
+    """``[finest, …, coarsest]``: ``scales`` models (fewer only once a level is one pixel)."""
     models = [model]
-    while len(models) < scales and min(models[-1].shape) >= 2 * min_side:
+    while len(models) < scales and max(models[-1].shape) > 1:
         models.append(coarser(models[-1]))
     return models
 

@@ -68,7 +68,8 @@ def ingest(dump: Path, store: Path, overwrite: bool, tile: int, quiet: bool) -> 
 
 @cli.command()
 @click.argument("store", type=click.Path(path_type=Path))
-@click.option("--method", default=None, help="geometric (default for calibrated sweeps).")
+@click.option("--method", default=None,
+              help="geometric (default for calibrated sweeps) | mrf.")
 @click.option("--k", "k", type=int, default=None, help="K-pair step (default round(0.35 N)).")
 @click.option("--backend", default=None, help="numpy | taichi | opencl (or DFD_BACKEND).")
 @click.option("--config", "config_file", default=None, help="Pipeline preset or TOML file.")
@@ -80,13 +81,22 @@ def ingest(dump: Path, store: Path, overwrite: bool, tile: int, quiet: bool) -> 
 @click.option("--scheduler", default=None, help="sync | threads | processes.")
 @click.option("--workers", type=int, default=None, help="Workers of the scheduler.")
 @click.option("--resume", is_flag=True, help="Finish an interrupted run.")
+@click.option("--mrf-optimizer", type=click.Choice(["icm", "sa"]), default=None,
+              help="MRF: icm (fast) or sa (simulated annealing).")
+@click.option("--lambda", "smoothness", type=float, default=None,
+              help="MRF: prior weight λ (nats per px² of Δσ difference).")
+@click.option("--levels", type=int, default=None, help="MRF: number of Δσ labels.")
+@click.option("--iterations", type=int, default=None,
+              help="MRF: sweeps per pyramid level (ICM at most; SA annealing).")
 @click.option("--set", "settings", multiple=True, metavar="SECTION.KEY=VALUE",
               help="Override any config value, e.g. geometric.window_radius=4.")
 @click.option("-q", "--quiet", is_flag=True)
 def depth(store: Path, method: str | None, k: int | None, backend: str | None,
           config_file: str | None, depth_range: tuple[float, float] | None,
           blur_slope: float | None, threads: int | None, scheduler: str | None,
-          workers: int | None, resume: bool, settings: tuple[str, ...], quiet: bool) -> None:
+          workers: int | None, resume: bool, mrf_optimizer: str | None,
+          smoothness: float | None, levels: int | None, iterations: int | None,
+          settings: tuple[str, ...], quiet: bool) -> None:
     """Compute depth and confidence for a store."""
     from pipeline.config import load_pipeline_config, merge
     from pipeline.depth import run_depth
@@ -95,7 +105,9 @@ def depth(store: Path, method: str | None, k: int | None, backend: str | None,
     config = merge(config, {"depth": {
         "method": method, "k": k, "depth_range": list(depth_range) if depth_range else None,
         "blur_slope": blur_slope, "threads": threads, "scheduler": scheduler,
-        "workers": workers}})
+        "workers": workers},
+        "mrf": {"optimizer": mrf_optimizer, "lambda": smoothness, "levels": levels,
+                "iterations": iterations}})
     config["depth"]["backend"] = backend_name(backend, config)
     summary = run_depth(store, config, resume=resume, quiet=quiet)
     if not quiet:

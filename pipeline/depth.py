@@ -39,7 +39,9 @@ class TileJob:
     def __call__(self, index: tuple[int, int]) -> tuple[int, int]:
         tile = self.grid.tile_at(*index)
         block = np.asarray(_frames(self.store)[(slice(None),) + tile.block])
-        self.staged.write_tile(index, tile.region, self.plan.compute(block, tile.inner))
+        extra = {"origin": (tile.block[0].start, tile.block[1].start)} \
+            if self.plan.wants_origin else {}
+        self.staged.write_tile(index, tile.region, self.plan.compute(block, tile.inner, **extra))
         return index
 
 
@@ -60,9 +62,9 @@ def run_depth(
 
     _, h, w = frames.shape
     chunk = int(frames.chunks[-1])
-    grid = TileGrid(h, w, chunk, plan.halo)
+    grid = TileGrid(h, w, plan.tile or chunk, plan.halo)
     run_info = {"method": method.name, "parameters": plan.parameters,
-                "backend": depth_cfg["backend"], "shape": [h, w], "tile": chunk}
+                "backend": depth_cfg["backend"], "shape": [h, w], "tile": plan.tile or chunk}
     staged = StagedOutputs(store, "depth", plan.outputs, chunk, _jsonable(run_info), resume)
     done = staged.done_tiles()
     todo = [t.index for t in grid if t.index not in done]

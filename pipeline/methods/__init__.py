@@ -5,9 +5,11 @@ from __future__ import annotations
 from pipeline.errors import InputError
 from pipeline.methods.base import DepthMethod, MethodPlan
 from pipeline.methods.geometric import GeometricMethod
+from pipeline.methods.mrf import MRFMethod
 
 METHODS: dict[str, type[DepthMethod]] = {
     GeometricMethod.name: GeometricMethod,
+    MRFMethod.name: MRFMethod,
 }
 
 

@@ -52,6 +52,10 @@ class MethodPlan:
     ``compute(block, inner)`` gets the raw frames of a tile plus halo, ``(N, h, w)``, and the
     tile's slices inside the block; it returns one array per output, cropped to the tile.
     It must be picklable, so process and distributed workers can run it.
+
+    ``tile``: a tile side the method prefers (a multiple of the store's chunk; ``None``: the
+    chunk). ``wants_origin``: ``compute`` also takes ``origin=(y0, x0)``, the image position of
+    the block's first pixel (methods that couple pixels use it to match the whole image).
     """
 
     halo: int
@@ -59,6 +63,8 @@ class MethodPlan:
     compute: TileCompute
     parameters: dict[str, Any]
     depth_unit: str
+    tile: int | None = None
+    wants_origin: bool = False
 
 
 class DepthMethod(Protocol):

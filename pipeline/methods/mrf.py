@@ -1,0 +1,154 @@
+"""``--method mrf``: the MAP blur field of each K-pair (§2.1), Eq. 29 per pair, K-pair fusion.
+
+The MRF couples every pixel to its neighbours, so a tile is only exact with a halo as wide as
+the optimiser's reach (:func:`kernels.mrf.halo`: the blur bank and window, two pixels per sweep
+on each pyramid level scaled by the level, and the relaxation). That reach is most of a normal
+image, so the method runs on the whole image as one tile when it has at most
+``mrf.whole_image_pixels`` pixels (memory grows as pixels × levels), and otherwise on the store's
+tiles with that halo (``mrf.tile_halo`` caps it, trading exactness at tile borders for speed).
+Either way the plan's ``halo`` states the exact reach, and the tile function gets its block's
+image position so that the checkerboard colours and the random numbers are the whole image's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+
+from kernels import get_backend
+from kernels.focused_image import focused_image
+from kernels.fusion import fuse_pair_depths
+from kernels.geometric import default_k, k_pairs
+from kernels.mrf import MRFParams, halo, mrf_stack, neighbour_contrast, pyramid_scales
+from kernels.noise import stack_noise_sigma
+from kernels.optics import Sweep, max_abs_delta_sigma
+from kernels.scale_space import BlurBank
+from pipeline.errors import InputError, optics_errors
+from pipeline.methods.base import MethodPlan, StackContext
+from pipeline.methods.geometric import FusionParams
+from pipeline.store import OutputSpec
+from pipeline.sweeps import sweep_from_manifest, working_range
+
+# [mrf] config keys → MRFParams fields
+_PARAMS = {"levels": "levels", "window_radius": "window_radius", "lambda": "smoothness",
+           "truncation": "truncation", "edge_scale": "edge_scale", "optimizer": "optimizer",
+           "iterations": "iterations", "quench": "quench", "t_start": "t_start",
+           "t_end": "t_end", "seed": "seed", "scales": "scales", "relax": "relax",
+           "noise_weight": "noise_weight", "precision_scale": "precision_scale"}
+
+
+def mrf_params(table: dict[str, Any]) -> MRFParams:
+    """``MRFParams`` from the ``[mrf]`` table; a bad value is an InputError naming its key."""
+    kwargs = {}
+    for key, field in _PARAMS.items():
+        if key in table:
+            default = getattr(MRFParams, field)
+            try:
+                kwargs[field] = type(default)(table[key])
+            except (TypeError, ValueError):
+                raise InputError(f"mrf.{key}", f"expected a {type(default).__name__}, "
+                                               f"got {table[key]!r}") from None
+    try:
+        return MRFParams(**kwargs)
+    except ValueError as e:
+        raise InputError("mrf", str(e)) from None
+
+
+@dataclass(frozen=True)
+class MRFTile:
+    """The per-tile work of the MRF method; picklable for process workers."""
+
+    backend: str
+    threads: int | None
+    sweep: Sweep
+    pairs: tuple[tuple[int, int], ...]
+    intervals: tuple[tuple[float, float], ...]
+    bank: BlurBank
+    params: MRFParams
+    fusion: FusionParams
+    depth_range: tuple[float, float]
+    noise_sigma: float
+    contrast: float
+    scale: float
+
+    def __call__(self, block: np.ndarray, inner: tuple[slice, slice],
+                 origin: tuple[int, int] = (0, 0)) -> dict[str, np.ndarray]:
+        frames = block.astype(np.float32) * np.float32(self.scale)
+        solver = get_backend(self.backend, self.threads).mrf_solve
+        found = mrf_stack(frames, self.pairs, self.intervals, self.bank, self.params,
+                          self.noise_sigma, self.contrast, solver, origin)
+        # fused on the whole block: the focused image reads two pixels around each pixel
+        delta, residual = found.delta_sigma, found.residual
+        depths = np.stack([self.sweep.depth_from_delta_sigma(delta[p], i, j)
+                           for p, (i, j) in enumerate(self.pairs)]).astype(np.float32)
+        pair_conf = np.where(np.isfinite(depths), found.confidence, 0).astype(np.float32)
+        depth, conf = fuse_pair_depths(depths, pair_conf, self.depth_range,
+                                       self.fusion.bins, self.fusion.min_confidence)
+        aif = focused_image(frames, depth, self.sweep)
+        crop = (slice(None),) + inner
+        return {"depth": depth[inner], "confidence": conf[inner], "aif": aif[inner],
+                "pairs/depth": depths[crop], "pairs/confidence": pair_conf[crop],
+                "pairs/delta_sigma": delta[crop], "pairs/residual": residual[crop]}
+
+
+class MRFMethod:
+    name: ClassVar[str] = "mrf"
+
+    def plan(self, context: StackContext, config: dict[str, Any]) -> MethodPlan:
+        n, h, w = context.shape
+        depth_cfg, table, geo, fus = (config["depth"], config.get("mrf", {}),
+                                      config["geometric"], config["fusion"])
+        sweep = sweep_from_manifest(context.manifest, depth_cfg.get("blur_slope"))
+        depth_range = tuple(depth_cfg.get("depth_range") or working_range(context.manifest, sweep))
+        if not depth_range[0] < depth_range[1]:
+            raise InputError("--depth-range", f"inverted range {list(depth_range)}")
+        k = depth_cfg.get("k") or default_k(n)
+        if not 1 <= k < n:
+            raise InputError("--k", f"must be between 1 and {n - 1} for {n} frames, got {k}")
+        pairs = tuple(k_pairs(n, k))
+        with optics_errors():
+            intervals = tuple(sweep.search_interval(i, j, depth_range) for i, j in pairs)
+            reach = max_abs_delta_sigma(sweep, list(pairs), depth_range)
+        params = mrf_params(table)
+        params = MRFParams(**{**asdict(params),
+                              "scales": pyramid_scales((h, w), params.scales)})
+        try:
+            bank = BlurBank.covering(reach, ratio=float(geo["bank_ratio"]),
+                                     sigma_min=float(geo["sigma_min"]),
+                                     truncate=float(geo["truncate"]))
+            fusion = FusionParams(int(fus["bins"]), float(fus["min_confidence"]))
+        except ValueError as e:
+            raise InputError("geometric", str(e)) from None
+        crop = context.central_crop()
+        noise = stack_noise_sigma(crop)
+        contrast = neighbour_contrast(crop.mean(axis=0))
+        compute = MRFTile(
+            backend=depth_cfg["backend"], threads=depth_cfg.get("threads"), sweep=sweep,
+            pairs=pairs, intervals=intervals, bank=bank, params=params, fusion=fusion,
+            depth_range=depth_range, noise_sigma=noise, contrast=contrast, scale=context.scale)
+        exact = halo(bank, params)
+        whole = h * w <= int(table.get("whole_image_pixels", 1 << 21))
+        chunk = int(context.frames.chunks[-1])
+        tile = -(-max(h, w) // chunk) * chunk if whole else None
+        cap = table.get("tile_halo")
+        tile_halo = exact if whole or cap is None else min(exact, int(cap))
+        p = len(pairs)
+        outputs = [OutputSpec("depth", (h, w)), OutputSpec("confidence", (h, w), fill_value=0.0),
+                   OutputSpec("aif", (h, w)),
+                   OutputSpec("pairs/depth", (p, h, w)),
+                   OutputSpec("pairs/confidence", (p, h, w), fill_value=0.0),
+                   OutputSpec("pairs/delta_sigma", (p, h, w)),
+                   OutputSpec("pairs/residual", (p, h, w))]
+        parameters = {
+            "k": k, "pairs": [list(pr) for pr in pairs],
+            "intervals": [list(iv) for iv in intervals], "depth_range": list(depth_range),
+            "mrf": asdict(params),
+            "bank": {"sigmas": list(bank.sigmas), "truncate": bank.truncate,
+                     "ratio": float(geo["bank_ratio"])},
+            "fusion": asdict(fusion), "noise_sigma": noise, "edge_contrast": contrast,
+            "exact_halo": exact, "whole_image": whole,
+        }
+        return MethodPlan(tile_halo, outputs, compute, parameters, context.depth_unit,
+                          tile=tile, wants_origin=True)

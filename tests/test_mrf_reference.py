@@ -1,0 +1,244 @@
+"""The NumPy reference of the MRF method (Ban et al. 2022, §2.1; kernels/mrf.py)."""
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from kernels import geometric as geo
+from kernels import mrf
+from kernels.focused_image import focused_image
+from kernels.scale_space import BlurBank, blur_levels
+
+
+def random_model(h=19, w=23, levels=9, seed=0, smoothness=3.0, truncation=1.0):
+    rng = np.random.default_rng(seed)
+    ds = np.linspace(-2.0, 3.0, levels)
+    data = rng.integers(0, 4 * mrf.ENERGY_SCALE, (h, w, levels)).astype(np.int32)
+    return mrf.LabelModel(ds, data, mrf.pairwise_table(ds, smoothness, truncation),
+                          rng.integers(0, mrf.WEIGHT_ONE + 1, (h, w - 1)).astype(np.int32),
+                          rng.integers(0, mrf.WEIGHT_ONE + 1, (h - 1, w)).astype(np.int32))
+
+
+def direct_energy(model, labels):
+    """E(l) by a plain loop over pixels and edges: an independent reading of the definition."""
+    h, w = labels.shape
+    total = 0
+    for y in range(h):
+        for x in range(w):
+            a = labels[y, x]
+            total += int(model.data[y, x, a])
+            if x + 1 < w:
+                total += int(model.pairwise[a, labels[y, x + 1]]) * int(model.weight_x[y, x])
+            if y + 1 < h:
+                total += int(model.pairwise[a, labels[y + 1, x]]) * int(model.weight_y[y, x])
+    return total
+
+
+def test_energy_is_the_sum_of_data_and_weighted_pairwise_terms():
+    model = random_model(7, 9, 5)
+    labels = np.random.default_rng(1).integers(0, 5, (7, 9)).astype(np.int32)
+    assert mrf.energy(model, labels) == direct_energy(model, labels)
+
+
+def test_local_energies_are_the_energy_change_of_one_pixel():
+    model = random_model(6, 8, 6, seed=2)
+    labels = np.random.default_rng(3).integers(0, 6, (6, 8)).astype(np.int32)
+    local = mrf.local_energies(model, labels)
+    base = mrf.energy(model, labels)
+    for y, x in [(0, 0), (2, 5), (5, 7), (3, 0)]:
+        for a in range(6):
+            changed = labels.copy()
+            changed[y, x] = a
+            assert (mrf.energy(model, changed) - base
+                    == int(local[y, x, a]) - int(local[y, x, labels[y, x]]))
+
+
+def test_pairwise_prior_is_the_truncated_quadratic_line_process():
+    ds = np.array([0.0, 0.5, 1.0, 3.0])
+    table = mrf.pairwise_table(ds, smoothness=2.0, truncation=1.0)
+    nats = table / (mrf.ENERGY_SCALE / mrf.WEIGHT_ONE)
+    # λ·min(Δ², T): smooth below √T, a flat λT for a step
+    np.testing.assert_allclose(nats[0], [0.0, 0.5, 2.0, 2.0], atol=1e-2)
+    assert np.array_equal(table, table.T)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_icm_energy_never_increases(seed):
+    model = random_model(seed=seed)
+    result = mrf.solve(model, mrf.winner_take_all(model), mrf.Schedule((), 50), trace=True)
+    e = np.array(result.energies)
+    assert len(e) >= 3
+    assert np.all(np.diff(e) <= 0)
+    assert e[-1] < e[0]
+    # it stopped because a sweep changed nothing: the labels are a fixed point
+    again = mrf.solve(model, result.labels, mrf.Schedule((), 5))
+    assert again.sweeps == 1 and np.array_equal(again.labels, result.labels)
+
+
+def test_icm_breaks_ties_towards_the_smallest_label():
+    ds = np.linspace(0, 1, 4)
+    data = np.zeros((3, 3, 4), np.int32)
+    model = mrf.LabelModel(ds, data, mrf.pairwise_table(ds, 0.0, 1.0),
+                           np.zeros((3, 2), np.int32), np.zeros((2, 3), np.int32))
+    labels = np.full((3, 3), 3, np.int32)
+    assert np.all(mrf.solve(model, labels, mrf.Schedule((), 3)).labels == 0)
+
+
+def test_gibbs_draw_follows_the_bucketed_boltzmann_distribution():
+    n, levels = 40000, 4
+    e = np.tile(np.array([0, 1, 2, 6]) * 1000, (n, 1)).astype(np.int32)
+    bucket = 250  # T = 16 * 250 quanta
+    r = mrf.random_u32(7, 0, np.arange(n) // 200, np.arange(n) % 200)
+    drawn = mrf.gibbs_draw(e, bucket, mrf.gibbs_weights(levels), r)
+    table = mrf.gibbs_weights(levels)
+    p = table[np.minimum(e[0] // bucket, len(table) - 1)].astype(float)
+    p /= p.sum()
+    freq = np.bincount(drawn, minlength=levels) / n
+    np.testing.assert_allclose(freq, p, atol=0.01)
+    # and the weights are exp(-E/T) to within a bucket
+    expect = np.exp(-e[0] / (bucket * mrf.BUCKETS_PER_T))
+    np.testing.assert_allclose(p, expect / expect.sum(), atol=0.03)
+
+
+def test_random_numbers_are_counter_based():
+    y, x = np.arange(50) // 10, np.arange(50) % 10
+    a = mrf.random_u32(3, 5, y, x)
+    assert np.array_equal(a, mrf.random_u32(3, 5, y, x))
+    assert np.array_equal(a[17:30], mrf.random_u32(3, 5, y[17:30], x[17:30]))
+    assert not np.array_equal(a, mrf.random_u32(3, 6, y, x))
+    assert not np.array_equal(a, mrf.random_u32(4, 5, y, x))
+    u = mrf.random_u32(0, 0, np.arange(100000) // 300, np.arange(100000) % 300) / 2.0**32
+    assert abs(u.mean() - 0.5) < 0.005 and abs(u.var() - 1 / 12) < 0.002
+
+
+def test_coarser_model_is_a_quarter_of_the_fine_energy_of_block_constant_labels():
+    m = random_model(12, 16, 7, seed=4)
+    # multiples of 4, so that the floored means are exact
+    model = mrf.LabelModel(m.delta_sigma, m.data // 4 * 4, m.pairwise, m.weight_x // 4 * 4,
+                           m.weight_y // 4 * 4)
+    coarse = mrf.coarser(model)
+    assert coarse.shape == (6, 8)
+    labels = np.random.default_rng(5).integers(0, 7, coarse.shape).astype(np.int32)
+    fine = labels.repeat(2, 0).repeat(2, 1)
+    assert 4 * mrf.energy(coarse, labels) == mrf.energy(model, fine)
+    odd = mrf.coarser(random_model(7, 9, 3))
+    assert odd.shape == (4, 5) and odd.weight_x.shape == (4, 4) and odd.weight_y.shape == (3, 5)
+
+
+def _pair(true_ds, shape=(48, 64), step=None, seed=5):
+    """Frames with a known relative blur: frame 1 = G(Δσ) * frame 2 for Δσ > 0 (Eq. 22)."""
+    rng = np.random.default_rng(seed)
+    sharp = ndimage.gaussian_filter(rng.random(shape), 0.8).astype(np.float32) * 3
+    base = ndimage.gaussian_filter(sharp, 1.0, mode="reflect", truncate=5)
+    frames = []
+    for ds in (true_ds,) if step is None else true_ds:
+        other = ndimage.gaussian_filter(base, abs(ds), mode="reflect", truncate=5)
+        frames.append((other, base) if ds > 0 else (base, other))
+    if step is None:
+        i1, i2 = frames[0]
+    else:  # left part at the first Δσ, right part at the second
+        i1 = np.where(np.arange(shape[1]) < step, frames[0][0], frames[1][0])
+        i2 = np.where(np.arange(shape[1]) < step, frames[0][1], frames[1][1])
+    noise = rng.normal(0, 0.003, (2,) + shape).astype(np.float32)
+    return np.stack([i1, i2]).astype(np.float32) + noise
+
+
+def _solve(frames, params, interval=(-4.0, 4.0), trace=False, bank=None):
+    bank = bank or BlurBank.covering(4.0, ratio=1.15)
+    lev = [blur_levels(f, bank) for f in frames]
+    contrast = mrf.neighbour_contrast(frames.mean(0))
+    model, nats, neg, pos = mrf.pair_model(lev[0], lev[1], frames[0], frames[1], interval, bank,
+                                           params, 0.003, contrast)
+    return mrf.solve_pair(model, nats, neg, pos, interval, bank, params, 0.003, trace=trace)
+
+
+def test_data_volume_is_the_geometric_data_term_at_each_label():
+    frames = _pair(1.3)
+    bank = BlurBank.covering(4.0)
+    lev = [blur_levels(f, bank) for f in frames]
+    neg = geo.side_moments(lev[0], frames[1], 1)
+    pos = geo.side_moments(lev[1], frames[0], 1)
+    ds = mrf.label_values(-3.0, 3.5, 7)
+    vol = mrf.data_volume(ds, neg, pos, bank)
+    for n, d in enumerate(ds):
+        ref = geo.data_term(np.full(frames.shape[1:], d), neg, pos, bank)
+        np.testing.assert_allclose(vol[..., n], ref, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("true_ds", [-2.3, 0.9, 2.8])
+def test_mrf_recovers_a_uniform_relative_blur(true_ds):
+    field = _solve(_pair(true_ds), mrf.MRFParams(levels=41, scales=3))
+    inner = field.delta_sigma[8:-8, 8:-8]
+    assert np.median(inner) == pytest.approx(true_ds, abs=0.05)
+    assert np.mean(np.abs(inner - true_ds) < 0.15) > 0.95
+    assert np.median(field.confidence) > 0.2
+
+
+def test_mrf_keeps_a_step_sharp_where_the_windowed_search_smears_it():
+    frames = _pair((-1.5, 2.5), shape=(40, 80), step=40)
+    field = _solve(frames, mrf.MRFParams(levels=41, scales=3))
+    bank = BlurBank.covering(4.0, ratio=1.15)
+    found = geo.search_stack(frames, [(0, 1)], [(-4.0, 4.0)], bank, geo.GeometricParams(), 0.003)
+
+    def between(ds):
+        rows = ds[6:-6, 20:60]
+        return np.mean((rows > -1.5 + 0.4) & (rows < 2.5 - 0.4), axis=0).sum()
+
+    assert between(field.delta_sigma) <= 1.5  # pixels per row caught between the two levels
+    assert between(field.delta_sigma) < 0.5 * between(found.delta_sigma[0])
+
+
+def test_annealing_reaches_lower_energy_than_icm():
+    frames = _pair((-1.5, 2.5), shape=(40, 56), step=23, seed=11)
+    frames += np.random.default_rng(2).normal(0, 0.02, frames.shape).astype(np.float32)
+    common = dict(levels=33, scales=1, smoothness=12.0, truncation=0.5)
+    icm = _solve(frames, mrf.MRFParams(optimizer="icm", **common))
+    sa = _solve(frames, mrf.MRFParams(optimizer="sa", iterations=40, seed=3, **common))
+    assert sa.energy < icm.energy
+
+
+def test_halo_grows_with_sweeps_and_pyramid_and_is_aligned():
+    bank = BlurBank.covering(3.0)
+    small = mrf.halo(bank, mrf.MRFParams(iterations=2, scales=1, relax=0))
+    assert small == bank.halo + 0 + 1 + 2 * 2 + 1
+    big = mrf.halo(bank, mrf.MRFParams(iterations=5, scales=3))
+    assert big > small and big % 4 == 0
+    assert mrf.pyramid_scales((480, 640), 4) == 4
+    assert mrf.pyramid_scales((40, 300), 4) == 2
+
+
+def test_params_are_validated():
+    with pytest.raises(ValueError, match="levels"):
+        mrf.MRFParams(levels=1)
+    with pytest.raises(ValueError, match="optimizer"):
+        mrf.MRFParams(optimizer="bp")
+    with pytest.raises(ValueError, match="t_end"):
+        mrf.MRFParams(t_start=0.1, t_end=1.0)
+
+
+def test_focused_image_takes_the_frames_in_focus_and_can_sharpen_them():
+    rng = np.random.default_rng(0)
+    sharp = ndimage.gaussian_filter(rng.random((40, 50)), 1.5).astype(np.float32)
+
+    class Sweep:  # frame k is in focus at depth k; blur grows 1.2 px per unit of defocus
+        def sigma(self, depth, k):
+            return 1.2 * (k - np.asarray(depth))
+
+    depth = np.where(np.arange(50) < 25, 1.0, 2.4)[None].repeat(40, 0)
+    frames = np.stack([ndimage.gaussian_filter(sharp, 1.2 * abs(k - 1.0)) for k in range(4)])
+    right = np.stack([ndimage.gaussian_filter(sharp, 1.2 * abs(k - 2.4)) for k in range(4)])
+    frames[:, :, 25:] = right[:, :, 25:]
+
+    def err(a, cols):
+        return float(np.sqrt(np.mean((a - sharp)[4:-4, cols] ** 2)))
+
+    aif = focused_image(frames, depth, Sweep())
+    left, far = slice(4, 21), slice(29, 46)
+    assert err(aif, left) < 1e-3  # frame 1 is in focus there
+    assert err(aif, far) < 0.5 * err(frames.mean(0), far)
+    # the blend trades a little blur for averaged noise (none here) against the nearest frame
+    assert err(aif, far) <= 1.3 * err(frames[2], far)
+    sharpened = focused_image(frames, depth, Sweep(), max_deblur=1.0)
+    assert err(sharpened, far) < 0.7 * err(aif, far)  # no noise: the inverse blur pays
+    no_depth = focused_image(frames, np.full(depth.shape, np.nan), Sweep())
+    assert np.isfinite(no_depth).all() and err(no_depth, left) < 1e-3
