@@ -87,9 +87,11 @@ class MRFParams:
     quench: int = 10  # SA: ICM sweeps at most after annealing
     t_start: float = 2.0  # SA: T_0 in nats
     t_end: float = 0.05  # SA: T_{n−1} in nats
+    t_refine: float = 0.1  # SA: T_0 on the pyramid levels below the coarsest
     seed: int = 0
     scales: int = 4  # pyramid levels, coarse to fine (1: the full-resolution grid only)
     relax: int = 32  # rounds of the continuous relaxation and of the confidence's BP
+    relax_truncation: float = 6.0  # the relaxation joins edges with Δ² < this × T
     noise_weight: float = 1.0  # κ, as in the geometric confidence
     precision_scale: float = 0.01  # τ, as in the geometric confidence
 
@@ -108,8 +110,9 @@ class MRFParams:
             raise ValueError(f"scales must be >= 1, got {self.scales}")
         if self.iterations < 0 or self.quench < 0:
             raise ValueError("iterations and quench must be >= 0")
-        if not 0 < self.t_end <= self.t_start:
-            raise ValueError(f"need 0 < t_end <= t_start, got {self.t_end}, {self.t_start}")
+        if not 0 < self.t_end <= min(self.t_start, self.t_refine):
+            raise ValueError(f"need 0 < t_end <= t_start and t_refine, got t_end {self.t_end}, "
+                             f"t_start {self.t_start}, t_refine {self.t_refine}")
         if not self.precision_scale > 0:
             raise ValueError(f"precision_scale must be > 0, got {self.precision_scale}")
 
@@ -395,10 +398,14 @@ class Schedule:
     seed: int = 0
 
     @classmethod
-    def from_params(cls, params: MRFParams) -> Schedule:
+    def from_params(cls, params: MRFParams, refine: bool = False) -> Schedule:
+        """The schedule of ``params``; ``refine``: for a pyramid level below the coarsest, whose
+        annealing starts from ``t_refine`` (it starts from good labels, which a hot start
+        would only scramble)."""
         if params.optimizer == "icm":
             return cls((), params.iterations, params.seed)
-        return cls(tuple(annealing_buckets(params.t_start, params.t_end, params.iterations)),
+        t0 = min(params.t_refine, params.t_start) if refine else params.t_start
+        return cls(tuple(annealing_buckets(t0, params.t_end, params.iterations)),
                    params.quench, params.seed)
 
 
@@ -535,9 +542,10 @@ def solve_coarse_to_fine(
     solver: Solver = solve,
     origin: tuple[int, int] = (0, 0),
     trace: bool = False,
+    refine: Schedule | None = None,
 ) -> tuple[SolveResult, list[SolveResult]]:
-    """Run ``schedule`` on each level of the pyramid, coarsest first, from its data-only labels;
-    each finer level starts from the coarser labels repeated 2×2.
+    """Run ``schedule`` on the coarsest level of the pyramid from its data-only labels, then
+    ``refine`` (default: ``schedule``) on each finer level from the coarser labels repeated 2×2.
 
     Returns the finest level's result and every level's, coarsest first. ``origin`` must be a
     multiple of ``2^(scales−1)`` for tiles to match the whole image.
@@ -550,7 +558,8 @@ def solve_coarse_to_fine(
         if level < len(models) - 1:
             labels = np.ascontiguousarray(
                 labels.repeat(2, axis=0).repeat(2, axis=1)[: m.shape[0], : m.shape[1]])
-        step = Schedule(schedule.buckets, schedule.quench, level_seed(schedule.seed, level))
+        use = schedule if level == len(models) - 1 or refine is None else refine
+        step = Schedule(use.buckets, use.quench, level_seed(use.seed, level))
         o = (origin[0] >> level, origin[1] >> level)
         results.append(solver(m, labels, step, o, trace=trace))
         labels = results[-1].labels
@@ -624,10 +633,9 @@ def _springs(delta_sigma: NDArray, model: LabelModel,
     """Stiffness ``2λ w_pq`` of the edges whose line is off at ``Δσ``, 0 where it is on."""
     wx = model.weight_x / WEIGHT_ONE
     wy = model.weight_y / WEIGHT_ONE
-    kx = np.where(np.diff(delta_sigma, axis=1) ** 2 < params.truncation,
-                  2.0 * params.smoothness * wx, 0.0)
-    ky = np.where(np.diff(delta_sigma, axis=0) ** 2 < params.truncation,
-                  2.0 * params.smoothness * wy, 0.0)
+    limit = params.truncation * params.relax_truncation
+    kx = np.where(np.diff(delta_sigma, axis=1) ** 2 < limit, 2.0 * params.smoothness * wx, 0.0)
+    ky = np.where(np.diff(delta_sigma, axis=0) ** 2 < limit, 2.0 * params.smoothness * wy, 0.0)
     return kx, ky
 
 
@@ -764,7 +772,7 @@ def solve_pair(
 ) -> PairField:
     """Optimise one pair's model and derive ``Δσ``, residual and confidence from the MAP."""
     result, _ = solve_coarse_to_fine(model, Schedule.from_params(params), params.scales, solver,
-                                     origin, trace)
+                                     origin, trace, Schedule.from_params(params, refine=True))
     labels = result.labels
     start = subpixel_delta_sigma(model, labels, local_energies(model, labels))
     phi_map = np.maximum(data_term(start, neg, pos, bank), 0.0)

@@ -188,10 +188,11 @@ def test_mrf_keeps_a_step_sharp_where_the_windowed_search_smears_it():
     assert between(field.delta_sigma) < 0.5 * between(found.delta_sigma[0])
 
 
-def test_annealing_reaches_lower_energy_than_icm():
+@pytest.mark.parametrize("scales", [1, 2])
+def test_annealing_reaches_lower_energy_than_icm(scales):
     frames = _pair((-1.5, 2.5), shape=(40, 56), step=23, seed=11)
     frames += np.random.default_rng(2).normal(0, 0.02, frames.shape).astype(np.float32)
-    common = dict(levels=33, scales=1, smoothness=12.0, truncation=0.5)
+    common = dict(levels=33, scales=scales, smoothness=12.0, truncation=0.5)
     icm = _solve(frames, mrf.MRFParams(optimizer="icm", **common))
     sa = _solve(frames, mrf.MRFParams(optimizer="sa", iterations=40, seed=3, **common))
     assert sa.energy < icm.energy

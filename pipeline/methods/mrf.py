@@ -35,7 +35,8 @@ from pipeline.sweeps import sweep_from_manifest, working_range
 _PARAMS = {"levels": "levels", "window_radius": "window_radius", "lambda": "smoothness",
            "truncation": "truncation", "edge_scale": "edge_scale", "optimizer": "optimizer",
            "iterations": "iterations", "quench": "quench", "t_start": "t_start",
-           "t_end": "t_end", "seed": "seed", "scales": "scales", "relax": "relax",
+           "t_end": "t_end", "t_refine": "t_refine", "seed": "seed", "scales": "scales",
+           "relax": "relax", "relax_truncation": "relax_truncation",
            "noise_weight": "noise_weight", "precision_scale": "precision_scale"}
 
 
