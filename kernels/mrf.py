@@ -198,13 +198,15 @@ def data_volume(
     Equal to :func:`kernels.geometric.data_term` on a constant map, but each label reads one
     bank interval, so its cost is three array operations.
     """
-    out = np.empty(negative.p.shape[1:] + (len(delta_sigma),), np.float32)
+    out = np.empty((len(delta_sigma),) + negative.p.shape[1:], np.float32)
     for n, ds in enumerate(delta_sigma):
         side = positive if ds >= 0 else negative
         k, a = bank.interpolation(np.array(ds * ds), n_levels=side.p.shape[0])
         k, a = int(k), np.float32(a)
-        out[..., n] = side.p[k] + np.float32(2) * a * side.q[k] + a * a * side.r[k]
-    return out
+        np.multiply(side.q[k], np.float32(2) * a, out=out[n])
+        out[n] += side.p[k]
+        out[n] += (a * a) * side.r[k]
+    return np.ascontiguousarray(np.moveaxis(out, 0, -1))
 
 
 def quantize(x: NDArray, scale: float, limit: int) -> IntArray:

@@ -1,6 +1,7 @@
 """Benchmark of the MRF method against the geometric method, and of the MRF optimisers.
 
-``bench_mrf()`` is what ``dfd bench`` calls (``python -m pipeline.bench_mrf`` runs it alone):
+``bench_mrf()`` is the function for ``dfd bench`` to call; ``python -m pipeline.bench_mrf`` runs
+it alone:
 
 - **Accuracy and time** on rendered stacks (``dfd simulate``: 640×480, 13 frames, the demo
   optics, shot and read noise): for each scene × texture, the geometric method and the MRF
@@ -75,6 +76,7 @@ def compare_methods(
     frames: int = 13,
     mrf_overrides: dict[str, Any] | None = None,
     progress: bool = True,
+    geometric: bool = True,
 ) -> list[dict[str, Any]]:
     """Geometric and MRF (each optimiser) on every scene × texture, on one backend."""
     rows = []
@@ -82,19 +84,43 @@ def compare_methods(
         for texture in textures:
             dump, store = rendered_store(root, scene, texture, *size, frames)
             row: dict[str, Any] = {"scene": scene, "texture": texture, "backend": backend}
-            base = load_pipeline_config(overrides={"depth": {"backend": backend}})
-            row["geometric"] = _run(store, dump, {**base, "depth": {**base["depth"],
-                                                                   "method": "geometric"}})
+            if geometric:
+                row["geometric"] = _run(store, dump, load_pipeline_config(overrides={
+                    "depth": {"backend": backend, "method": "geometric"}}))
             for opt in optimizers:
                 cfg = load_pipeline_config(overrides={
                     "depth": {"backend": backend, "method": "mrf"},
                     "mrf": {**(mrf_overrides or {}), "optimizer": opt}})
-                result = _run(store, dump, cfg)
-                result["time_ratio"] = result["seconds"] / row["geometric"]["seconds"]
-                row[f"mrf_{opt}"] = result
+                row[f"mrf_{opt}"] = _run(store, dump, cfg)
             rows.append(row)
             if progress:
                 print(_summary_line(row), flush=True)
+    return rows
+
+
+def backend_times(root: Path, scene: str = "staircase", texture: str = "gravel",
+                  backends: tuple[str, ...] = ("numpy", "taichi", "opencl"),
+                  optimizers: tuple[str, ...] = ("icm", "sa"),
+                  size: tuple[int, int] = (640, 480), frames: int = 13) -> list[dict[str, Any]]:
+    """The MRF method on each backend that starts here, beside the NumPy geometric method."""
+    from kernels import get_backend
+    from kernels.runtime import BackendUnavailable
+
+    dump, store = rendered_store(root, scene, texture, *size, frames)
+    rows = [{"method": "geometric", "backend": "numpy", **_run(store, dump, load_pipeline_config(
+        overrides={"depth": {"backend": "numpy", "method": "geometric"}}))}]
+    for backend in backends:
+        try:
+            get_backend(backend).operation("mrf_solve")
+        except BackendUnavailable as e:
+            rows.append({"method": "mrf", "backend": backend, "unavailable": str(e)})
+            continue
+        for opt in optimizers:
+            cfg = load_pipeline_config(overrides={"depth": {"backend": backend, "method": "mrf"},
+                                                  "mrf": {"optimizer": opt}})
+            rows.append({"method": f"mrf_{opt}", "backend": backend, **_run(store, dump, cfg)})
+    for r in rows:
+        r.pop("steps", None)
     return rows
 
 
@@ -111,7 +137,7 @@ def _summary_line(row: dict[str, Any]) -> str:
 
 def energy_traces(root: Path, scene: str = "staircase", texture: str = "gravel",
                   pair: int = 3, backend: str = "numpy",
-                  crop: tuple[slice, slice] | None = None) -> dict[str, Any]:
+                  size: tuple[int, int] = (640, 480), frames: int = 13) -> dict[str, Any]:
     """Energy after every sweep of each optimiser on one pair (finest level for the pyramid)."""
     from kernels import get_backend
     from kernels import mrf as m
@@ -121,20 +147,19 @@ def energy_traces(root: Path, scene: str = "staircase", texture: str = "gravel",
     from pipeline.methods.mrf import MRFMethod
     from pipeline.store import dfd_attrs
 
-    dump, store = rendered_store(root, scene, texture, 640, 480, 13)
+    dump, store = rendered_store(root, scene, texture, *size, frames)
     group = open_store(store)
     meta = dfd_attrs(group)
     config = load_pipeline_config(overrides={"depth": {"method": "mrf"}})
     plan = MRFMethod().plan(StackContext(group["frames"], meta["manifest"], meta["depth_unit"]),
                             config)
     tile = plan.compute
-    frames = np.asarray(group["frames"][...], np.float32) * np.float32(tile.scale)
-    if crop is not None:
-        frames = frames[(slice(None),) + crop]
+    stack = np.asarray(group["frames"][...], np.float32) * np.float32(tile.scale)
+    pair = min(pair, len(tile.pairs) - 1)
     (i, j), interval = tile.pairs[pair], tile.intervals[pair]
     need = _levels_needed([(i, j)], [interval], tile.bank)
-    lev = {f: blur_levels(frames[f], tile.bank, need[f]) for f in (i, j)}
-    model, *_ = m.pair_model(lev[i], lev[j], frames[i], frames[j], interval, tile.bank,
+    lev = {f: blur_levels(stack[f], tile.bank, need[f]) for f in (i, j)}
+    model, *_ = m.pair_model(lev[i], lev[j], stack[i], stack[j], interval, tile.bank,
                              tile.params, tile.noise_sigma, tile.contrast)
     solver = get_backend(backend).mrf_solve
     out: dict[str, Any] = {"scene": scene, "texture": texture, "pair": [i, j],
@@ -162,28 +187,38 @@ def energy_traces(root: Path, scene: str = "staircase", texture: str = "gravel",
 
 
 def plot_energy(traces: dict[str, Any], out: Path) -> None:
-    """Energy (nats) after each sweep on the finest grid, one line per optimiser."""
+    """Energy (nats) after each sweep on the finest grid, one line per optimiser; the right
+    panel zooms on the coarse-to-fine runs, relative to the lowest final energy."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7.0, 4.2), dpi=120)
+    fig, (ax, zoom) = plt.subplots(1, 2, figsize=(11.0, 4.2), dpi=120)
     styles = {"ICM": "C0--", "SA": "C3--", "ICM, coarse to fine": "C0-",
               "SA, coarse to fine": "C3-"}
+    best = min(run["final_energy_nats"] for run in traces["runs"].values())
     for name, run in traces["runs"].items():
         e = np.asarray(run["finest_trace_nats"])
-        ax.plot(np.arange(len(e)), e, styles.get(name, "-"), marker=".", ms=3,
-                label=f"{name}: {run['final_energy_nats']:.4g} nats, {run['seconds']:.1f} s")
+        label = f"{name}: {run['final_energy_nats']:.5g} nats, {run['seconds']:.1f} s"
+        ax.plot(np.arange(len(e)), e, styles.get(name, "-"), marker=".", ms=3, label=label)
+        if "coarse" in name:
+            zoom.plot(np.arange(len(e)), e - best, styles.get(name, "-"), marker=".", ms=3,
+                      label=name)
     ax.set_xlabel("sweep on the full-resolution grid (0: its starting labels)")
     ax.set_ylabel("energy E (nats, up to a constant)")
     ax.set_yscale("log")
-    h, w = traces["shape"]
-    ax.set_title(f"MRF energy by optimiser: {traces['scene']}/{traces['texture']}, pair "
-                 f"{tuple(traces['pair'])}, {w}×{h}, {traces['levels']} labels "
-                 f"({traces['backend']})", fontsize=9)
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
+    zoom.set_xlabel("sweep on the full-resolution grid")
+    zoom.set_ylabel("E − lowest final E (nats)")
+    zoom.set_yscale("symlog", linthresh=100)
+    zoom.grid(alpha=0.3, which="both")
+    zoom.legend(fontsize=8)
+    h, w = traces["shape"]
+    fig.suptitle(f"MRF energy by optimiser: {traces['scene']}/{traces['texture']}, pair "
+                 f"{tuple(traces['pair'])}, {w}×{h}, {traces['levels']} labels "
+                 f"({traces['backend']})", fontsize=10)
     fig.tight_layout()
     tmp = out.with_name(out.name + ".partial.png")
     fig.savefig(tmp)
@@ -201,20 +236,86 @@ def bench_mrf(
     data_dir: Path = Path("datasets/generated/bench_mrf"),
     scenes: tuple[str, ...] = SCENES,
     textures: tuple[str, ...] = TEXTURES,
-    optimizers: tuple[str, ...] = ("icm", "sa"),
+    sa_textures: tuple[str, ...] = ("gravel",),
     backend: str = "numpy",
     energy_backend: str = "numpy",
+    backends: tuple[str, ...] = ("numpy", "taichi", "opencl"),
+    size: tuple[int, int] = (640, 480),
+    frames: int = 13,
 ) -> dict[str, Any]:
-    """Run both parts, write ``mrf.json`` and ``mrf_energy.png`` into ``out_dir``."""
+    """Run every part; write ``mrf.json``, ``MRF.md`` and ``mrf_energy.png`` into ``out_dir``.
+
+    ICM (the default optimiser) runs on every scene × texture; annealing, about ten times
+    slower in NumPy, on the ``sa_textures`` only.
+    """
     out_dir.mkdir(parents=True, exist_ok=True)
     data_dir.mkdir(parents=True, exist_ok=True)
-    traces = energy_traces(data_dir, backend=energy_backend)
+    traces = energy_traces(data_dir, backend=energy_backend, size=size, frames=frames)
     plot_energy(traces, out_dir / "mrf_energy.png")
-    rows = compare_methods(data_dir, scenes, textures, optimizers, backend)
+    rows = compare_methods(data_dir, scenes, textures, ("icm",), backend, size, frames)
+    sa_rows = compare_methods(data_dir, scenes, sa_textures, ("sa",), backend, size, frames,
+                              geometric=False, progress=False)
+    for row in rows:
+        for sa in sa_rows:
+            if (sa["scene"], sa["texture"]) == (row["scene"], row["texture"]):
+                row["mrf_sa"] = sa["mrf_sa"]
+    for row in rows:
+        for key in [k for k in row if k.startswith("mrf_")]:
+            row[key]["time_ratio"] = row[key]["seconds"] / row["geometric"]["seconds"]
     result = {"machine": machine(), "paper_table_1": PAPER_TABLE_1, "methods": rows,
+              "backends": backend_times(data_dir, backends=backends, size=size, frames=frames),
               "energy": traces}
     (out_dir / "mrf.json").write_text(json.dumps(result, indent=1))
+    (out_dir / "MRF.md").write_text(markdown(result))
     return result
+
+
+def markdown(result: dict[str, Any]) -> str:
+    """The results as the README's tables."""
+    m = result["machine"]
+    lines = ["# MRF method benchmark (`pipeline/bench_mrf.py`)", "",
+             f"Machine: {m['platform']}, {m['cpus']} CPUs, load average at the end "
+             f"{m['load_average'][0]:.1f} (times are wall-clock).", "",
+             "| scene | texture | geometric RMS (µm) / valid / s | MRF ICM RMS / valid / s (×) "
+             "| MRF SA RMS / valid / s (×) |", "| --- | --- | --- | --- | --- |"]
+
+    def cell(r: dict[str, Any] | None) -> str:
+        if r is None:
+            return "–"
+        ratio = f" ({r['time_ratio']:.1f}×)" if "time_ratio" in r else ""
+        return f"{1000 * r['rms']:.2f} / {r['valid_fraction']:.3f} / {r['seconds']:.0f}{ratio}"
+
+    for row in result["methods"]:
+        lines.append(f"| {row['scene']} | {row['texture']} | {cell(row['geometric'])} | "
+                     f"{cell(row.get('mrf_icm'))} | {cell(row.get('mrf_sa'))} |")
+    lines += ["", "Steps (staircase): 10-90 % width (px, mean over rows and steps), RMS within "
+              "±5 px of the steps and elsewhere (µm), step offset (px, median):", "",
+              "| texture | method | width | band RMS | off-band RMS | offset |",
+              "| --- | --- | --- | --- | --- | --- |"]
+    for row in result["methods"]:
+        if row["scene"] != "staircase":
+            continue
+        for key in [k for k in row if k == "geometric" or k.startswith("mrf_")]:
+            st = row[key]["steps"]
+            off = np.median([s["offset_median"] for s in st["steps"]])
+            lines.append(f"| {row['texture']} | {key} | {st['width_mean']:.2f} | "
+                         f"{1000 * st['band_rms']:.1f} | {1000 * st['off_band_rms']:.2f} | "
+                         f"{off:+.2f} |")
+    lines += ["", "Backends (staircase/gravel, whole stack):", "",
+              "| method | backend | s | RMS (µm) |", "| --- | --- | --- | --- |"]
+    for r in result["backends"]:
+        if "unavailable" in r:
+            lines.append(f"| {r['method']} | {r['backend']} | unavailable | |")
+        else:
+            lines.append(f"| {r['method']} | {r['backend']} | {r['seconds']:.0f} | "
+                         f"{1000 * r['rms']:.3f} |")
+    lines += ["", "Energy by optimiser (one pair, see `mrf_energy.png`):", "",
+              "| optimiser | final energy (nats) | s | sweeps per level (coarse first) |",
+              "| --- | --- | --- | --- |"]
+    for name, run in result["energy"]["runs"].items():
+        lines.append(f"| {name} | {run['final_energy_nats']:.0f} | {run['seconds']:.1f} | "
+                     f"{run['sweeps_per_level']} |")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":
@@ -225,9 +326,11 @@ if __name__ == "__main__":
     ap.add_argument("--data", type=Path, default=Path("datasets/generated/bench_mrf"))
     ap.add_argument("--scenes", default=",".join(SCENES))
     ap.add_argument("--textures", default=",".join(TEXTURES))
-    ap.add_argument("--optimizers", default="icm,sa")
+    ap.add_argument("--sa-textures", default="gravel")
     ap.add_argument("--backend", default="numpy")
     ap.add_argument("--energy-backend", default="numpy")
+    ap.add_argument("--backends", default="numpy,taichi,opencl")
     a = ap.parse_args()
     bench_mrf(a.out, a.data, tuple(a.scenes.split(",")), tuple(a.textures.split(",")),
-              tuple(a.optimizers.split(",")), a.backend, a.energy_backend)
+              tuple(a.sa_textures.split(",")), a.backend, a.energy_backend,
+              tuple(a.backends.split(",")))

@@ -89,3 +89,22 @@ def test_mrf_tiles_with_the_exact_halo_equal_the_whole_image(tmp_path):
         for name in ("pairs/delta_sigma", "pairs/confidence", "depth", "aif"):
             np.testing.assert_allclose(b[name][...], a[name][...], rtol=1e-6, atol=1e-7,
                                        equal_nan=True, err_msg=f"{optimizer} {name}")
+
+
+def test_bench_mrf_writes_results_tables_and_the_energy_plot(tmp_path):
+    from pipeline.bench_mrf import bench_mrf
+
+    out = tmp_path / "bench"
+    result = bench_mrf(out, tmp_path / "data", scenes=("staircase",), textures=("gravel",),
+                       backends=("numpy",), size=(72, 56), frames=6)
+    row = result["methods"][0]
+    assert {"geometric", "mrf_icm", "mrf_sa"} <= set(row)
+    assert row["mrf_icm"]["time_ratio"] > 0 and "steps" in row["mrf_icm"]
+    runs = result["energy"]["runs"]
+    assert set(runs) == {"ICM", "SA", "ICM, coarse to fine", "SA, coarse to fine"}
+    trace = runs["ICM"]["finest_trace_nats"]
+    assert all(b <= a for a, b in zip(trace, trace[1:], strict=False))
+    assert (out / "mrf_energy.png").stat().st_size > 10000
+    text = (out / "MRF.md").read_text()
+    assert "| staircase | gravel |" in text and "coarse to fine" in text
+    assert json.loads((out / "mrf.json").read_text())["backends"][0]["method"] == "geometric"
