@@ -30,6 +30,11 @@ OPERATIONS: dict[str, dict[str, str]] = {
         "taichi": "kernels.geometric_taichi:search_stack",
         "opencl": "kernels.geometric_opencl:search_stack",
     },
+    "mrf_solve": {
+        "numpy": "kernels.mrf:solve",
+        "taichi": "kernels.mrf_taichi:solve",
+        "opencl": "kernels.mrf_opencl:solve",
+    },
 }
 
 # What ``auto`` resolves to, fastest first (measured by ``dfd bench``, benchmarks/RESULTS.md).
@@ -69,7 +74,8 @@ class Backend:
         return self.operation(op)
 
     def describe(self) -> dict[str, Any]:
-        module = importlib.import_module(OPERATIONS["search_stack"][self.name].split(":")[0])
+        table = next(t for t in OPERATIONS.values() if self.name in t)
+        module = importlib.import_module(table[self.name].split(":")[0])
         describe = getattr(module, "describe", None)
         if describe is None:
             import numpy as np

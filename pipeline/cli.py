@@ -103,6 +103,13 @@ def ingest(dump: Path, store: Path, overwrite: bool, tile: int, watch: bool, set
 @click.option("--address", default=None, help="Connect to a Dask scheduler (tcp://HOST:PORT).")
 @click.option("--scheduler-file", default=None, help="Connect via a Dask scheduler file.")
 @click.option("--resume", is_flag=True, help="Finish an interrupted run.")
+@click.option("--mrf-optimizer", type=click.Choice(["icm", "sa"]), default=None,
+              help="MRF: icm (fast) or sa (simulated annealing).")
+@click.option("--lambda", "smoothness", type=float, default=None,
+              help="MRF: prior weight λ (nats per px² of Δσ difference).")
+@click.option("--levels", type=int, default=None, help="MRF: number of Δσ labels.")
+@click.option("--iterations", type=int, default=None,
+              help="MRF: sweeps per pyramid level (ICM at most; SA annealing).")
 @click.option("--set", "settings", multiple=True, metavar="SECTION.KEY=VALUE",
               help="Override any config value, e.g. geometric.window_radius=4.")
 @click.option("-q", "--quiet", is_flag=True)
@@ -111,6 +118,8 @@ def depth(store: Path, method: str | None, k: int | None, backend: str | None,
           blur_slope: float | None, threads: int | None, device: str | None,
           scheduler: str | None, workers: int | None, local_cluster: int | None,
           address: str | None, scheduler_file: str | None, resume: bool,
+          mrf_optimizer: str | None, smoothness: float | None, levels: int | None,
+          iterations: int | None,
           settings: tuple[str, ...], quiet: bool) -> None:
     """Compute depth and confidence for a store."""
     from pipeline.config import load_pipeline_config, merge
@@ -123,7 +132,9 @@ def depth(store: Path, method: str | None, k: int | None, backend: str | None,
                   "blur_slope": blur_slope, "threads": threads, "device": device},
         "schedule": {"scheduler": scheduler, "workers": workers,
                      "local_cluster": local_cluster, "address": address,
-                     "scheduler_file": scheduler_file}})
+                     "scheduler_file": scheduler_file},
+        "mrf": {"optimizer": mrf_optimizer, "lambda": smoothness, "levels": levels,
+                "iterations": iterations}})
     config["depth"]["backend"] = backend_name(backend, config)
     summary = run_depth(store, config, resume=resume, quiet=quiet)
     if not quiet:

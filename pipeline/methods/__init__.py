@@ -8,11 +8,13 @@ from pipeline.errors import InputError
 from pipeline.methods.base import DepthMethod, MethodPlan
 from pipeline.methods.dff import DffMethod
 from pipeline.methods.geometric import GeometricMethod
+from pipeline.methods.mrf import MRFMethod
 from pipeline.sweeps import is_calibrated
 
 METHODS: dict[str, type[DepthMethod]] = {
     GeometricMethod.name: GeometricMethod,
     DffMethod.name: DffMethod,
+    MRFMethod.name: MRFMethod,
 }
 
 
