@@ -336,14 +336,22 @@ def _local_energies(model: LabelModel, flat_labels: IntArray, colour: _Colour,
     return e
 
 
-def local_energies(model: LabelModel, labels: IntArray) -> IntArray:
-    """``E_p(l)`` for every pixel and label given its neighbours' labels, ``(H, W, L)``."""
-    flat = np.asarray(labels, np.int32).ravel()
-    data = model.data.reshape(-1, model.levels)
-    out = np.empty_like(data)
-    for colour in _colours(model, (0, 0)):
-        out[colour.index] = _local_energies(model, flat, colour, data[colour.index])
-    return out.reshape(model.data.shape)
+def local_energies(model: LabelModel, labels: IntArray,
+                   candidates: IntArray | None = None) -> NDArray[np.int64]:
+    """``E_p(l)`` given the neighbours' labels, for every label ``(H, W, L)``, or only for the
+    ``candidates[y, x, c]`` labels ``(H, W, C)``."""
+    lab = np.asarray(labels).astype(np.intp)
+    h, w = lab.shape
+    cand = (np.broadcast_to(np.arange(model.levels), (h, w, model.levels)) if candidates is None
+            else np.asarray(candidates).astype(np.intp))
+    pw = model.pairwise.astype(np.int64)
+    wx, wy = model.weight_x[..., None], model.weight_y[..., None]
+    e = np.take_along_axis(model.data, cand, -1).astype(np.int64)
+    e[:, 1:] += pw[cand[:, 1:], lab[:, :-1, None]] * wx    # left neighbour
+    e[:, :-1] += pw[cand[:, :-1], lab[:, 1:, None]] * wx   # right
+    e[1:] += pw[cand[1:], lab[:-1, :, None]] * wy          # up
+    e[:-1] += pw[cand[:-1], lab[1:, :, None]] * wy         # down
+    return e
 
 
 def winner_take_all(model: LabelModel) -> IntArray:
@@ -576,8 +584,7 @@ def _at(volume: NDArray, labels: NDArray) -> NDArray:
     return np.take_along_axis(volume, labels.astype(np.intp)[..., None], -1)[..., 0]
 
 
-def subpixel_delta_sigma(model: LabelModel, labels: IntArray,
-                         local: IntArray) -> NDArray[np.float64]:
+def subpixel_delta_sigma(model: LabelModel, labels: IntArray) -> NDArray[np.float64]:
     """``Δσ`` at the vertex of the parabola through ``E_p`` at ``l* − 1, l*, l* + 1``.
 
     Kept within half a level of ``Δσ_{l*}``; the end labels stay where they are.
@@ -585,9 +592,8 @@ def subpixel_delta_sigma(model: LabelModel, labels: IntArray,
     levels = model.levels
     step = (model.delta_sigma[-1] - model.delta_sigma[0]) / (levels - 1)
     lab = labels.astype(np.intp)
-    e0 = _at(local, lab).astype(np.float64)
-    em = _at(local, np.clip(lab - 1, 0, levels - 1)).astype(np.float64)
-    ep = _at(local, np.clip(lab + 1, 0, levels - 1)).astype(np.float64)
+    around = np.clip(lab[..., None] + np.array([-1, 0, 1]), 0, levels - 1)
+    em, e0, ep = np.moveaxis(local_energies(model, labels, around).astype(np.float64), -1, 0)
     curv = em - 2 * e0 + ep
     inner = (lab > 0) & (lab < levels - 1) & (curv > 0)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -654,23 +660,27 @@ def relax(
     iterations from ``start``. Removes the terraces of the discrete labels on smooth surfaces
     and interpolates untextured pixels from their textured neighbours.
     """
-    kx, ky = _springs(start, model, params)
-    num_k = np.zeros_like(start)
-    num_k[:, 1:] += kx
-    num_k[:, :-1] += kx
-    num_k[1:, :] += ky
-    num_k[:-1, :] += ky
-    denom = precision + num_k
-    x = start.copy()
+    f32 = np.float32  # a stencil on the whole image, memory-bound: single precision suffices
+    kx, ky = (k.astype(f32) for k in _springs(start, model, params))
+    prec = np.asarray(precision, f32)
+    denom = prec.copy()
+    denom[:, 1:] += kx
+    denom[:, :-1] += kx
+    denom[1:, :] += ky
+    denom[:-1, :] += ky
+    moves = denom > 0  # elsewhere (no data, no springs) x keeps its start
+    denom[~moves] = 1.0
+    data_pull = prec * np.asarray(mu, f32)
+    x = np.asarray(start, f32).copy()
+    pull = np.empty_like(x)
     for _ in range(iterations):
-        pull = precision * mu
+        np.copyto(pull, data_pull)
         pull[:, 1:] += kx * x[:, :-1]
         pull[:, :-1] += kx * x[:, 1:]
         pull[1:, :] += ky * x[:-1, :]
         pull[:-1, :] += ky * x[1:, :]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            x = np.where(denom > 0, pull / denom, x)
-    return np.clip(x, model.delta_sigma[0], model.delta_sigma[-1])
+        x = np.where(moves, pull / denom, x)
+    return np.clip(x.astype(np.float64), model.delta_sigma[0], model.delta_sigma[-1])
 
 
 def marginal_precision(
@@ -687,26 +697,27 @@ def marginal_precision(
     ``p`` is ``k·Q/(k + Q)`` with ``Q`` the precision of ``q`` without ``p``'s message; after
     ``iterations`` rounds the belief is ``P_p + Σ_q m_{q→p}``.
     """
+    f32 = np.float32  # as in relax: single precision, whole-image stencils
     h, w = precision.shape
-    kx, ky = _springs(delta_sigma, model, params)
+    kx, ky = (k.astype(f32) for k in _springs(delta_sigma, model, params))
+    prec = np.asarray(precision, f32)
+    tiny = np.finfo(f32).tiny
     # messages into each pixel from its left, right, upper and lower neighbour
-    left, right = np.zeros((h, w)), np.zeros((h, w))
-    up, down = np.zeros((h, w)), np.zeros((h, w))
+    left, right, up, down = (np.zeros((h, w), f32) for _ in range(4))
 
     def send(k: NDArray, q: NDArray) -> NDArray:
-        with np.errstate(invalid="ignore", divide="ignore"):
-            return np.where(k > 0, k * q / (k + q), 0.0)
+        # q ≥ 0, so k + q = 0 only where k = 0, which sends nothing
+        return k * q / np.maximum(k + q, tiny)
 
     for _ in range(iterations):
-        belief = precision + left + right + up + down
-        new_left, new_right = np.zeros((h, w)), np.zeros((h, w))
-        new_up, new_down = np.zeros((h, w)), np.zeros((h, w))
-        new_left[:, 1:] = send(kx, (belief - right)[:, :-1])
-        new_right[:, :-1] = send(kx, (belief - left)[:, 1:])
-        new_up[1:, :] = send(ky, (belief - down)[:-1, :])
-        new_down[:-1, :] = send(ky, (belief - up)[1:, :])
+        belief = prec + left + right + up + down
+        new_left, new_right, new_up, new_down = (np.zeros((h, w), f32) for _ in range(4))
+        new_left[:, 1:] = send(kx, belief[:, :-1] - right[:, :-1])
+        new_right[:, :-1] = send(kx, belief[:, 1:] - left[:, 1:])
+        new_up[1:, :] = send(ky, belief[:-1, :] - down[:-1, :])
+        new_down[:-1, :] = send(ky, belief[1:, :] - up[1:, :])
         left, right, up, down = new_left, new_right, new_up, new_down
-    return precision + left + right + up + down
+    return (prec + left + right + up + down).astype(np.float64)
 
 
 def mrf_confidence(
@@ -776,7 +787,7 @@ def solve_pair(
     result, _ = solve_coarse_to_fine(model, Schedule.from_params(params), params.scales, solver,
                                      origin, trace, Schedule.from_params(params, refine=True))
     labels = result.labels
-    start = subpixel_delta_sigma(model, labels, local_energies(model, labels))
+    start = subpixel_delta_sigma(model, labels)
     phi_map = np.maximum(data_term(start, neg, pos, bank), 0.0)
     mu, prec = data_quadratic(model, labels, nats, phi_map, params, noise_sigma)
     delta = relax(start, mu, prec, model, params, params.relax)
@@ -809,7 +820,7 @@ def mrf_stack(
 
     def levels(f: int) -> NDArray[np.float32]:
         if f not in cache:
-            cache[f] = blur_levels(frames[f], bank, need[f])
+            cache[f] = blur_levels(frames[f], bank, need[f], method="opencv")
         return cache[f]
 
     out = [np.empty((len(pairs),) + frames.shape[1:], np.float32) for _ in range(3)]

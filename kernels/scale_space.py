@@ -144,9 +144,30 @@ def blur(image: NDArray[np.float32], kernel: NDArray[np.float64]) -> NDArray[np.
     return ndimage.correlate1d(out, k, axis=-2, mode="reflect")
 
 
+def blur_opencv(image: NDArray[np.float32], kernel: NDArray[np.float64]) -> NDArray[np.float32]:
+    """:func:`blur` by ``cv2.sepFilter2D`` (SIMD, multi-threaded), equal to float rounding.
+
+    Falls back to :func:`blur` where the kernel is wider than the image, which OpenCV's
+    reflection does not cover.
+    """
+    import cv2
+
+    radius = len(kernel) // 2
+    if len(kernel) == 1 or radius >= min(image.shape):
+        return blur(image, kernel)
+    k = kernel.astype(np.float32)
+    return cv2.sepFilter2D(np.ascontiguousarray(image, np.float32), cv2.CV_32F, k, k,
+                           borderType=cv2.BORDER_REFLECT)
+
+
 def blur_levels(
-    image: NDArray[np.float32], bank: BlurBank, n_levels: int | None = None
+    image: NDArray[np.float32], bank: BlurBank, n_levels: int | None = None,
+    method: str = "reference",
 ) -> NDArray[np.float32]:
-    """``(levels, H, W)``: the frame at each of the bank's first ``n_levels`` levels."""
+    """``(levels, H, W)``: the frame at each of the bank's first ``n_levels`` levels.
+
+    ``method``: ``"reference"`` (:func:`blur`) or ``"opencv"`` (:func:`blur_opencv`).
+    """
     n = bank.n_levels if n_levels is None else n_levels
-    return np.stack([blur(image, bank.kernels[k]) for k in range(n)])
+    fn = {"reference": blur, "opencv": blur_opencv}[method]
+    return np.stack([fn(image, bank.kernels[k]) for k in range(n)])

@@ -159,7 +159,7 @@ def energy_traces(root: Path, scene: str = "staircase", texture: str = "gravel",
     pair = min(pair, len(tile.pairs) - 1)
     (i, j), interval = tile.pairs[pair], tile.intervals[pair]
     need = _levels_needed([(i, j)], [interval], tile.bank)
-    lev = {f: blur_levels(stack[f], tile.bank, need[f]) for f in (i, j)}
+    lev = {f: blur_levels(stack[f], tile.bank, need[f], "opencv") for f in (i, j)}
     model, *_ = m.pair_model(lev[i], lev[j], stack[i], stack[j], interval, tile.bank,
                              tile.params, tile.noise_sigma, tile.contrast)
     solver = get_backend(backend).mrf_solve

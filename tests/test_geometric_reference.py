@@ -43,6 +43,15 @@ def test_interpolated_blend_has_exactly_the_requested_variance():
         assert np.sum(psf * x * x) == pytest.approx(t, rel=1e-9)
 
 
+@pytest.mark.parametrize(("shape", "fallback"), [((37, 53), False), ((9, 200), True)])
+def test_opencv_blur_equals_the_reference(shape, fallback):
+    image = np.random.default_rng(5).random(shape, dtype=np.float32)
+    bank = BlurBank.covering(6.0)
+    fast = blur_levels(image, bank, method="opencv")
+    np.testing.assert_allclose(fast, blur_levels(image, bank), rtol=0, atol=2e-6)
+    assert (max(len(k) // 2 for k in bank.kernels) >= min(shape)) == fallback
+
+
 def test_moment_form_equals_the_direct_windowed_residual():
     """Φ from windowed moments is the plain Σ_W (Î − T)² of Eq. 25."""
     img1, img2 = _texture((40, 37), 1), _texture((40, 37), 2)

@@ -51,6 +51,9 @@ def test_local_energies_are_the_energy_change_of_one_pixel():
             changed[y, x] = a
             assert (mrf.energy(model, changed) - base
                     == int(local[y, x, a]) - int(local[y, x, labels[y, x]]))
+    candidates = np.random.default_rng(4).integers(0, 6, (6, 8, 3))
+    np.testing.assert_array_equal(mrf.local_energies(model, labels, candidates),
+                                  np.take_along_axis(local, candidates, -1))
 
 
 def test_pairwise_prior_is_the_truncated_quadratic_line_process():
