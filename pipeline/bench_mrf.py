@@ -102,23 +102,28 @@ def backend_times(root: Path, scene: str = "staircase", texture: str = "gravel",
                   backends: tuple[str, ...] = ("numpy", "taichi", "opencl"),
                   optimizers: tuple[str, ...] = ("icm", "sa"),
                   size: tuple[int, int] = (640, 480), frames: int = 13) -> list[dict[str, Any]]:
-    """The MRF method on each backend that starts here, beside the NumPy geometric method."""
+    """Both methods on each backend that starts here; MRF times also as a multiple of the
+    geometric method's on the same backend."""
     from kernels import get_backend
     from kernels.runtime import BackendUnavailable
 
     dump, store = rendered_store(root, scene, texture, *size, frames)
-    rows = [{"method": "geometric", "backend": "numpy", **_run(store, dump, load_pipeline_config(
-        overrides={"depth": {"backend": "numpy", "method": "geometric"}}))}]
+    rows = []
     for backend in backends:
         try:
             get_backend(backend).operation("mrf_solve")
         except BackendUnavailable as e:
             rows.append({"method": "mrf", "backend": backend, "unavailable": str(e)})
             continue
+        geo = {"method": "geometric", "backend": backend, **_run(store, dump, load_pipeline_config(
+            overrides={"depth": {"backend": backend, "method": "geometric"}}))}
+        rows.append(geo)
         for opt in optimizers:
             cfg = load_pipeline_config(overrides={"depth": {"backend": backend, "method": "mrf"},
                                                   "mrf": {"optimizer": opt}})
-            rows.append({"method": f"mrf_{opt}", "backend": backend, **_run(store, dump, cfg)})
+            run = _run(store, dump, cfg)
+            rows.append({"method": f"mrf_{opt}", "backend": backend, **run,
+                         "time_ratio": run["seconds"] / geo["seconds"]})
     for r in rows:
         r.pop("steps", None)
     return rows
@@ -238,21 +243,27 @@ def bench_mrf(
     scenes: tuple[str, ...] = SCENES,
     textures: tuple[str, ...] = TEXTURES,
     sa_textures: tuple[str, ...] = ("gravel",),
-    backend: str = "numpy",
+    backend: str = "auto",
     energy_backend: str = "numpy",
     backends: tuple[str, ...] = ("numpy", "taichi", "opencl"),
     size: tuple[int, int] = (640, 480),
     frames: int = 13,
+    write: bool = True,
 ) -> dict[str, Any]:
     """Run every part; write ``mrf.json``, ``MRF.md`` and ``mrf_energy.png`` into ``out_dir``.
 
-    ICM (the default optimiser) runs on every scene × texture; annealing, about ten times
-    slower in NumPy, on the ``sa_textures`` only.
+    ICM (the default optimiser) runs on every scene × texture; annealing, several times
+    slower, on the ``sa_textures`` only. ``backend`` (``auto``: what ``dfd depth`` picks) runs
+    both methods of the comparison; ``backends`` are timed on one stack.
     """
+    from kernels import get_backend
+
+    backend = get_backend(backend).name
     out_dir.mkdir(parents=True, exist_ok=True)
     data_dir.mkdir(parents=True, exist_ok=True)
     traces = energy_traces(data_dir, backend=energy_backend, size=size, frames=frames)
-    plot_energy(traces, out_dir / "mrf_energy.png")
+    if write:
+        plot_energy(traces, out_dir / "mrf_energy.png")
     rows = compare_methods(data_dir, scenes, textures, ("icm",), backend, size, frames)
     sa_rows = compare_methods(data_dir, scenes, sa_textures, ("sa",), backend, size, frames,
                               geometric=False, progress=False)
@@ -266,8 +277,12 @@ def bench_mrf(
     result = {"machine": machine(), "paper_table_1": PAPER_TABLE_1, "methods": rows,
               "backends": backend_times(data_dir, backends=backends, size=size, frames=frames),
               "energy": traces}
-    (out_dir / "mrf.json").write_text(json.dumps(result, indent=1))
-    (out_dir / "MRF.md").write_text(markdown(result))
+    if write:
+        for name, text in (("mrf.json", json.dumps(result, indent=1)),
+                           ("MRF.md", markdown(result))):
+            tmp = out_dir / f"{name}.partial"
+            tmp.write_text(text)
+            tmp.replace(out_dir / name)
     return result
 
 
@@ -281,7 +296,9 @@ def markdown(result: dict[str, Any]) -> str:
     m = result["machine"]
     lines = ["# MRF method benchmark (`pipeline/bench_mrf.py`)", "",
              f"Machine: {m['platform']}, {m['cpus']} CPUs, load average at the end "
-             f"{m['load_average'][0]:.1f} (times are wall-clock).", "",
+             f"{m['load_average'][0]:.1f} (times are wall-clock). Methods compared on the "
+             f"`{result['methods'][0]['backend']}` backend, one after the other in one process.",
+             "",
              "| scene | texture | geometric RMS (µm) / valid / s | MRF ICM RMS / valid / s (×) "
              "| MRF SA RMS / valid / s (×) |", "| --- | --- | --- | --- | --- |"]
 
@@ -308,13 +325,16 @@ def markdown(result: dict[str, Any]) -> str:
             lines.append(f"| {row['texture']} | {key} | {_num(st['width_mean'], '.2f')} | "
                          f"{_num(st['band_rms'], '.1f', 1000)} | "
                          f"{_num(st['off_band_rms'], '.2f', 1000)} | {_num(off, '+.2f')} |")
-    lines += ["", "Backends (staircase/gravel, whole stack):", "",
-              "| method | backend | s | RMS (µm) |", "| --- | --- | --- | --- |"]
+    lines += ["", "Backends (staircase/gravel, whole stack; × the geometric method on the "
+              "same backend):", "",
+              "| method | backend | s | × geometric | RMS (µm) |",
+              "| --- | --- | --- | --- | --- |"]
     for r in result["backends"]:
         if "unavailable" in r:
-            lines.append(f"| {r['method']} | {r['backend']} | unavailable | |")
+            lines.append(f"| {r['method']} | {r['backend']} | unavailable | | |")
         else:
-            lines.append(f"| {r['method']} | {r['backend']} | {r['seconds']:.0f} | "
+            ratio = f"{r['time_ratio']:.1f}" if "time_ratio" in r else "1"
+            lines.append(f"| {r['method']} | {r['backend']} | {r['seconds']:.1f} | {ratio} | "
                          f"{1000 * r['rms']:.3f} |")
     lines += ["", "Energy by optimiser (one pair, see `mrf_energy.png`):", "",
               "| optimiser | final energy (nats) | s | sweeps per level (coarse first) |",
@@ -334,7 +354,7 @@ if __name__ == "__main__":
     ap.add_argument("--scenes", default=",".join(SCENES))
     ap.add_argument("--textures", default=",".join(TEXTURES))
     ap.add_argument("--sa-textures", default="gravel")
-    ap.add_argument("--backend", default="numpy")
+    ap.add_argument("--backend", default="auto")
     ap.add_argument("--energy-backend", default="numpy")
     ap.add_argument("--backends", default="numpy,taichi,opencl")
     a = ap.parse_args()

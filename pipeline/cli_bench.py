@@ -105,10 +105,14 @@ def _sizes(value: str | None) -> list[tuple[int, int]] | None:
 @click.option("--out", type=click.Path(path_type=Path), default=None,
               help="Markdown results (default benchmarks/RESULTS.md).")
 @click.option("--no-write", is_flag=True, help="Do not write the markdown results.")
+@click.option("--mrf/--no-mrf", "with_mrf", default=True, show_default=True,
+              help="Also benchmark the MRF method against the geometric one, and its "
+                   "optimisers' energies (benchmarks/MRF.md, mrf.json, mrf_energy.png).")
 def bench(as_json: bool, sizes: str | None, repeats: int, quick: bool, names: str | None,
           threads: int | None, baseline_levels: int | None, budget: float, out: Path | None,
-          no_write: bool) -> None:
-    """Benchmark the Δσ search of every backend against the plain OpenCV way."""
+          no_write: bool, with_mrf: bool) -> None:
+    """Benchmark the Δσ search of every backend against the plain OpenCV way, then the MRF
+    method against the geometric method (``--quick``: one scene)."""
     from kernels.backends import BACKENDS
     from pipeline import bench as b
 
@@ -137,6 +141,15 @@ def bench(as_json: bool, sizes: str | None, repeats: int, quick: bool, names: st
         tmp.write_text(text)
         tmp.replace(path)
         log(f"wrote {path}")
+    if with_mrf:
+        from pipeline.bench_mrf import bench_mrf
+
+        log("MRF method against the geometric method (pipeline/bench_mrf.py)")
+        out_dir = (out or b.RESULTS).parent
+        scenes = {"scenes": ("staircase",), "textures": ("gravel",)} if quick else {}
+        report["mrf"] = bench_mrf(out_dir, backends=tuple(chosen or BACKENDS),
+                                  write=not no_write, **scenes)
+        log(f"wrote {out_dir / 'MRF.md'}" if not no_write else "MRF benchmark done")
     if as_json:
         click.echo(json.dumps(report, indent=2, default=float))
     else:

@@ -111,3 +111,4 @@ def test_bench_mrf_writes_results_tables_and_the_energy_plot(tmp_path):
     text = (out / "MRF.md").read_text()
     assert "| staircase | gravel |" in text and "coarse to fine" in text
     assert json.loads((out / "mrf.json").read_text())["backends"][0]["method"] == "geometric"
+    assert result["backends"][1]["time_ratio"] > 0
