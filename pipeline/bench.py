@@ -20,6 +20,7 @@ sizes beyond 2048² are mirror-tiled from the 2048² render.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -47,6 +48,8 @@ from kernels.optics import Sweep, max_abs_delta_sigma, signed_sqrt
 from kernels.runtime import BackendUnavailable, cache_dir
 from kernels.scale_space import BlurBank
 from kernels.search_plan import StackPlan, plan_stack
+from pipeline.config import load_pipeline_config
+from pipeline.methods.geometric import bank_covering, geometric_params
 
 RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "RESULTS.md"
 DEFAULT_SIZES = ((640, 480), (2048, 2048))
@@ -152,13 +155,20 @@ def _mirror(n: int, size: int) -> np.ndarray:
     return np.where(m >= size, 2 * size - 1 - m, m)
 
 
+def search_summary(stack: Stack) -> dict[str, Any]:
+    """The pairs and search parameters a stack is benchmarked with, for the report."""
+    return {"pairs": len(stack.pairs), "k": stack.pairs[0][1] - stack.pairs[0][0],
+            **dataclasses.asdict(stack.params)}
+
+
 def _stack(frames: np.ndarray, truth: np.ndarray, sweep: Sweep,
            depth_range: tuple[float, float], label: str) -> Stack:
     n = frames.shape[0]
     pairs = k_pairs(n, default_k(n))
     intervals = [sweep.search_interval(i, j, depth_range) for i, j in pairs]
-    bank = BlurBank.covering(max_abs_delta_sigma(sweep, pairs, depth_range))
-    return Stack(frames, truth, sweep, depth_range, pairs, intervals, bank, GeometricParams(),
+    geo = load_pipeline_config()["geometric"]  # what `dfd depth` runs by default
+    bank = bank_covering(max_abs_delta_sigma(sweep, pairs, depth_range), geo)
+    return Stack(frames, truth, sweep, depth_range, pairs, intervals, bank, geometric_params(geo),
                  stack_noise_sigma(frames), label)
 
 
@@ -333,6 +343,7 @@ def run_bench(options: BenchOptions, log: Log) -> dict[str, Any]:
         report["calibration"] = calibrate(vga, backends[fastest], fastest, log)
         levels = report["calibration"]["chosen_levels"]
     report["baseline_levels"] = levels = levels or baseline_opencv.DEFAULT_LEVELS
+    report["search"] = search_summary(vga)
 
     report["sizes"] = []
     for width, height in options.sizes:
@@ -600,9 +611,13 @@ def markdown(report: dict[str, Any]) -> str:
                      f"FMA rate {fma['gflops']:.0f} GFLOP/s (OpenCL, {fma['device']})"
                      if fma else "no OpenCL FMA rate"))
     lines.append("- no GPU was available: no GPU numbers were measured.")
+    sp = report["search"]
+    windows = "shiftable windows" if sp["shiftable_windows"] else "centred windows"
     lines += ["", "Inputs: the 13-frame gradient stack of `dfd simulate` (gravel texture, demo "
-              "optics, shot + read noise), K-pairs with K = 5 (8 pairs), window R = 3, n = 8, "
-              "ε = 0.02. Times are medians of "
+              f"optics, shot + read noise), K-pairs with K = {sp['k']} ({sp['pairs']} pairs); "
+              f"the `dfd depth` defaults: window R = {sp['window_radius']} ({windows}), "
+              f"n = {sp['points']}, ε = {sp['epsilon']}. The baseline uses centred windows of "
+              "the same R. Times are medians of "
               f"{report['options']['repeats']} runs after a warm-up (fewer where the `runs` "
               f"column says so: a run budget of {report['options'].get('budget_s')} s per "
               "measurement), divided by the pairs timed. "

@@ -69,9 +69,11 @@ def test_bench_size_reports_speed_agreement_and_accuracy(tiny_stack, monkeypatch
             assert agree["depth_rms_diff_of_range"] < 0.001
     report.update(date="today", machine=bench.machine_info(), versions=bench.versions(),
                   options=bench._options_dict(options), baseline_levels=11, sizes=[row],
-                  backends={n: b.describe() for n, b in backends.items()}, unavailable={})
+                  backends={n: b.describe() for n, b in backends.items()}, unavailable={},
+                  search=bench.search_summary(tiny_stack))
     text = bench.markdown(report)
     assert "| 96x72 | OpenCV baseline (11 levels)" in text and "no GPU" in text
+    assert f"window R = {tiny_stack.params.window_radius} (shiftable windows)" in text
     json.dumps(report, default=float)  # the --json output is plain JSON
 
 

@@ -63,6 +63,23 @@ class GeometricTile:
         return out
 
 
+def geometric_params(geo: dict[str, Any]) -> GeometricParams:
+    """The search parameters of a ``[geometric]`` config section (ValueError if out of range)."""
+    return GeometricParams(
+        window_radius=int(geo["window_radius"]), points=int(geo["points"]),
+        epsilon=float(geo["epsilon"]), noise_weight=float(geo["noise_weight"]),
+        precision_scale=float(geo["precision_scale"]),
+        shiftable_windows=bool(geo["shiftable_windows"]),
+        window_switch_margin=float(geo["window_switch_margin"]),
+        window_switch_noise=float(geo["window_switch_noise"]))
+
+
+def bank_covering(reach: float, geo: dict[str, Any]) -> BlurBank:
+    """The blur bank of a ``[geometric]`` config section, covering ``|Δσ| ≤ reach``."""
+    return BlurBank.covering(reach, ratio=float(geo["bank_ratio"]),
+                             sigma_min=float(geo["sigma_min"]), truncate=float(geo["truncate"]))
+
+
 class GeometricMethod:
     name: ClassVar[str] = "geometric"
 
@@ -87,16 +104,8 @@ class GeometricMethod:
             intervals = tuple(sweep.search_interval(i, j, depth_range) for i, j in pairs)
             reach = max_abs_delta_sigma(sweep, list(pairs), depth_range)
         try:
-            params = GeometricParams(
-                window_radius=int(geo["window_radius"]), points=int(geo["points"]),
-                epsilon=float(geo["epsilon"]), noise_weight=float(geo["noise_weight"]),
-                precision_scale=float(geo["precision_scale"]),
-                shiftable_windows=bool(geo["shiftable_windows"]),
-                window_switch_margin=float(geo["window_switch_margin"]),
-                window_switch_noise=float(geo["window_switch_noise"]))
-            bank = BlurBank.covering(reach, ratio=float(geo["bank_ratio"]),
-                                     sigma_min=float(geo["sigma_min"]),
-                                     truncate=float(geo["truncate"]))
+            params = geometric_params(geo)
+            bank = bank_covering(reach, geo)
             fusion = FusionParams(int(fus["bins"]), float(fus["min_confidence"]))
         except ValueError as e:
             raise InputError("geometric", str(e)) from None
