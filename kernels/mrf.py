@@ -808,10 +808,15 @@ def mrf_stack(
     contrast: float,
     solver: Solver = solve,
     origin: tuple[int, int] = (0, 0),
+    workers: int = 1,
 ) -> StackSearch:
     """The MRF blur field of every pair of a stack ``(N, H, W)``; outputs as the geometric search.
 
-    Each frame is blurred once, up to the deepest level any of its pairs needs.
+    With ``workers = 1`` each frame is blurred once, up to the deepest level any of its pairs
+    needs, and pairs run in order. With more, ``workers`` pairs run at once in threads (NumPy
+    and OpenCV release the GIL), each blurring its own two frames: a frame shared by two pairs
+    is blurred twice, and ``workers`` pairs' models are in memory at once. The results are the
+    same either way.
     """
     frames = np.asarray(frames, dtype=np.float32)
     need = _levels_needed(pairs, intervals, bank)
@@ -819,17 +824,35 @@ def mrf_stack(
     cache: dict[int, NDArray[np.float32]] = {}
 
     def levels(f: int) -> NDArray[np.float32]:
-        if f not in cache:
-            cache[f] = blur_levels(frames[f], bank, need[f], method="opencv")
-        return cache[f]
+        if f in cache:
+            return cache[f]
+        lev = blur_levels(frames[f], bank, need[f], method="opencv")
+        if workers == 1:
+            cache[f] = lev
+        return lev
 
-    out = [np.empty((len(pairs),) + frames.shape[1:], np.float32) for _ in range(3)]
-    for p, ((i, j), interval) in enumerate(zip(pairs, intervals, strict=True)):
+    def pair_field(p: int) -> PairField:
+        (i, j), interval = pairs[p], intervals[p]
         model, nats, neg, pos = pair_model(levels(i), levels(j), frames[i], frames[j], interval,
                                            bank, params, noise_sigma, contrast)
         field = solve_pair(model, nats, neg, pos, interval, bank, params, noise_sigma, solver,
                            origin)
-        out[0][p], out[1][p], out[2][p] = field.delta_sigma, field.residual, field.confidence
         for f in [f for f, last in last_use.items() if last == p]:
             cache.pop(f, None)
+        return field
+
+    out = [np.empty((len(pairs),) + frames.shape[1:], np.float32) for _ in range(3)]
+
+    def keep(p: int, field: PairField) -> None:
+        out[0][p], out[1][p], out[2][p] = field.delta_sigma, field.residual, field.confidence
+
+    if workers > 1 and len(pairs) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(min(workers, len(pairs))) as pool:
+            for p, field in enumerate(pool.map(pair_field, range(len(pairs)))):
+                keep(p, field)
+    else:
+        for p in range(len(pairs)):
+            keep(p, pair_field(p))
     return StackSearch(*out)

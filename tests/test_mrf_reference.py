@@ -246,3 +246,17 @@ def test_focused_image_takes_the_frames_in_focus_and_can_sharpen_them():
     assert err(sharpened, far) < 0.7 * err(aif, far)  # no noise: the inverse blur pays
     no_depth = focused_image(frames, np.full(depth.shape, np.nan), Sweep())
     assert np.isfinite(no_depth).all() and err(no_depth, left) < 1e-3
+
+
+def test_pairs_in_threads_give_the_sequential_result():
+    rng = np.random.default_rng(8)
+    frames = np.concatenate([_pair(1.1, shape=(30, 41), seed=4), _pair(-0.7, shape=(30, 41))])
+    frames += rng.normal(0, 0.003, frames.shape).astype(np.float32)
+    pairs, intervals = [(0, 1), (1, 2), (2, 3)], [(-3.0, 3.0)] * 3
+    bank = BlurBank.covering(3.0)
+    params = mrf.MRFParams(levels=17, scales=2, optimizer="sa", iterations=6)
+    contrast = mrf.neighbour_contrast(frames.mean(0))
+    one = mrf.mrf_stack(frames, pairs, intervals, bank, params, 0.003, contrast, workers=1)
+    two = mrf.mrf_stack(frames, pairs, intervals, bank, params, 0.003, contrast, workers=2)
+    for name in ("delta_sigma", "residual", "confidence"):
+        np.testing.assert_array_equal(getattr(one, name), getattr(two, name), err_msg=name)

@@ -12,6 +12,7 @@ image position so that the checkerboard colours and the random numbers are the w
 
 from __future__ import annotations
 
+import os
 from dataclasses import asdict, dataclass
 from typing import Any, ClassVar
 
@@ -79,7 +80,8 @@ class MRFTile:
         frames = block.astype(np.float32) * np.float32(self.scale)
         solver = get_backend(self.backend, self.threads).mrf_solve
         found = mrf_stack(frames, self.pairs, self.intervals, self.bank, self.params,
-                          self.noise_sigma, self.contrast, solver, origin)
+                          self.noise_sigma, self.contrast, solver, origin,
+                          workers=self.threads or os.cpu_count() or 1)
         # fused on the whole block: the focused image reads two pixels around each pixel
         delta, residual = found.delta_sigma, found.residual
         depths = np.stack([self.sweep.depth_from_delta_sigma(delta[p], i, j)
