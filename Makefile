@@ -62,10 +62,12 @@ big-scan: setup
 big-run: big-scan
 	$(PY) benchmarks/run_large_scan.py $(BIG)/dump $(BIG) -- $(BIG_DEPTH_ARGS)
 
-# Accuracy against ground truth on rendered stacks; writes benchmarks/ACCURACY.md.
+# Accuracy against ground truth on rendered stacks; writes benchmarks/ACCURACY.md (geometric)
+# and benchmarks/ACCURACY_MRF.md.
 ACCURACY_ARGS ?= --table2
 accuracy: setup
 	$(PY) benchmarks/accuracy.py $(ACCURACY_ARGS)
+	$(PY) benchmarks/accuracy.py --method mrf --out benchmarks/ACCURACY_MRF.md
 
 # Chunked vs in-memory throughput, workers, tile size; writes benchmarks/SCALING.md.
 bench-scaling: setup

@@ -74,11 +74,14 @@ def evaluate(store: Path, truth: np.ndarray, config: dict) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--method", default="geometric")
-    ap.add_argument("--backend", default="numpy")
+    ap.add_argument("--backend", default="auto", help="numpy | taichi | opencl | auto")
     ap.add_argument("--table2", action="store_true", help="also the K sweep of Table 2")
     ap.add_argument("--set", action="append", default=[], help="SECTION.KEY=VALUE")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "ACCURACY.md"))
     args = ap.parse_args()
+    from kernels import get_backend
+
+    args.backend = get_backend(args.backend).name  # the header names what ran
     from pipeline.cli import _parse_set
 
     config = load_pipeline_config(overrides=merge(
