@@ -111,7 +111,7 @@ def run_uncalibrated(args: argparse.Namespace) -> dict[str, Any]:
             k = {"dff": None, "geometric_k3": 3, "geometric_default_k": None}[method]
             config = load_pipeline_config(overrides={"depth": {
                 "method": "dff" if method == "dff" else "geometric", "k": k,
-                "backend": "numpy"}})
+                "backend": "auto"}})
             run_depth(store, config, quiet=True)
             g = open_store(store)
             row[method] = {**rms_of(g["depth"][...], truth),
