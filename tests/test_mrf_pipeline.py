@@ -54,8 +54,8 @@ def test_mrf_options_reach_the_parameters(small_dump, tmp_path):
 
 
 @pytest.mark.parametrize("args,field", [
-    (["--levels", "1"], "mrf"),
-    (["--set", "mrf.lambda=-1"], "mrf"),
+    (["--levels", "1"], "mrf.levels"),
+    (["--set", "mrf.lambda=-1"], "mrf.lambda"),
     (["--set", "mrf.levels=many"], "mrf.levels"),
     (["--mrf-optimizer", "bp"], "--mrf-optimizer"),
 ])

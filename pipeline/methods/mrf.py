@@ -55,7 +55,10 @@ def mrf_params(table: dict[str, Any]) -> MRFParams:
     try:
         return MRFParams(**kwargs)
     except ValueError as e:
-        raise InputError("mrf", str(e)) from None
+        message = str(e)
+        field = message.split()[0]
+        key = next((k for k, f in _PARAMS.items() if f == field), field)
+        raise InputError(f"mrf.{key}", message.replace(field, key, 1)) from None
 
 
 @dataclass(frozen=True)
