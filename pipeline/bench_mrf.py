@@ -259,6 +259,8 @@ def bench_mrf(
     from kernels import get_backend
 
     backend = get_backend(backend).name
+    energy_backend = get_backend(energy_backend).name
+    backends = tuple(get_backend(b).name if b == "auto" else b for b in backends)
     out_dir.mkdir(parents=True, exist_ok=True)
     data_dir.mkdir(parents=True, exist_ok=True)
     traces = energy_traces(data_dir, backend=energy_backend, size=size, frames=frames)

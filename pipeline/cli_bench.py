@@ -146,9 +146,11 @@ def bench(as_json: bool, sizes: str | None, repeats: int, quick: bool, names: st
 
         log("MRF method against the geometric method (pipeline/bench_mrf.py)")
         out_dir = (out or b.RESULTS).parent
-        scenes = {"scenes": ("staircase",), "textures": ("gravel",)} if quick else {}
-        report["mrf"] = bench_mrf(out_dir, backends=tuple(chosen or BACKENDS),
-                                  write=not no_write, **scenes)
+        # --quick: one scene, no annealing sweep, the auto backend only
+        scope = ({"scenes": ("staircase",), "textures": ("gravel",), "sa_textures": (),
+                  "energy_backend": "auto", "backends": ("auto",)} if quick
+                 else {"backends": tuple(chosen or BACKENDS)})
+        report["mrf"] = bench_mrf(out_dir, write=not no_write, **scope)
         log(f"wrote {out_dir / 'MRF.md'}" if not no_write else "MRF benchmark done")
     if as_json:
         click.echo(json.dumps(report, indent=2, default=float))
