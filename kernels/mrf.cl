@@ -4,6 +4,8 @@
 // in 1/256), so ICM's argmin (ties to the smallest label) and the integer heat-bath draw of
 // simulated annealing make exactly the reference's decisions.
 
+#define CACHE_LEVELS 128
+
 inline uint mix32(uint v) {
     // lowbias32 (C. Wellons)
     v ^= v >> 16;
@@ -42,17 +44,24 @@ __kernel void half_sweep(__global const int* data,      // (h, w, levels)
     if (y > 0) { n[2] = labels[(y - 1) * w + x]; wt[2] = wy[(y - 1) * w + x]; }
     if (y < h - 1) { n[3] = labels[(y + 1) * w + x]; wt[3] = wy[y * w + x]; }
     const size_t base = ((size_t)y * w + x) * levels;
+    // The heat bath reads every label's energy three times (minimum, total, draw): up to
+    // CACHE_LEVELS labels they are computed once and kept, as energies, then as weights.
+    int cache[CACHE_LEVELS];
+    const int cached = gibbs && levels <= CACHE_LEVELS;
     int best = 0, best_e = INT_MAX;
     for (int lab = 0; lab < levels; ++lab) {
         const int e = local_energy(data, pairwise, levels, base, lab, n, wt);
+        if (cached) cache[lab] = e;
         if (e < best_e) { best = lab; best_e = e; }
     }
     int chosen = best;
     if (gibbs) {
         int total = 0;
         for (int lab = 0; lab < levels; ++lab) {
-            const int e = local_energy(data, pairwise, levels, base, lab, n, wt);
-            total += table[min((e - best_e) / bucket, table_len - 1)];
+            const int e = cached ? cache[lab] : local_energy(data, pairwise, levels, base, lab, n, wt);
+            const int weight = table[min((e - best_e) / bucket, table_len - 1)];
+            if (cached) cache[lab] = weight;
+            total += weight;
         }
         uint r = mix32(seed ^ 0x9E3779B9u);
         r = mix32(r ^ counter);
@@ -61,8 +70,9 @@ __kernel void half_sweep(__global const int* data,      // (h, w, levels)
         const int target = (int)(((r >> 16) * (uint)total) >> 16);
         int acc = 0;
         for (int lab = 0; lab < levels; ++lab) {
-            const int e = local_energy(data, pairwise, levels, base, lab, n, wt);
-            acc += table[min((e - best_e) / bucket, table_len - 1)];
+            acc += cached ? cache[lab]
+                          : table[min((local_energy(data, pairwise, levels, base, lab, n, wt)
+                                       - best_e) / bucket, table_len - 1)];
             if (acc > target) { chosen = lab; break; }
         }
     }

@@ -40,7 +40,8 @@ def test_icm_labels_are_identical(fast_solve, h, w, levels, seed, origin):
     assert got.sweeps == ref.sweeps and got.energies == ref.energies
 
 
-@pytest.mark.parametrize("h,w,levels,seed", CASES[1:])
+# the OpenCL heat bath keeps the energies of up to 128 labels; 131 takes its other path
+@pytest.mark.parametrize("h,w,levels,seed", CASES[1:] + [(9, 14, 131, 5)])
 @pytest.mark.parametrize("origin", [(0, 0), (3, 8)])
 def test_annealing_labels_are_identical(fast_solve, h, w, levels, seed, origin):
     model = random_model(h, w, levels, seed, smoothness=5.0)
