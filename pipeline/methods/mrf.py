@@ -28,7 +28,7 @@ from kernels.optics import Sweep, max_abs_delta_sigma
 from kernels.scale_space import BlurBank
 from pipeline.errors import InputError, optics_errors
 from pipeline.methods.base import MethodPlan, StackContext
-from pipeline.methods.geometric import FusionParams
+from pipeline.methods.geometric import FusionParams, bank_covering
 from pipeline.store import OutputSpec
 from pipeline.sweeps import sweep_from_manifest, working_range
 
@@ -121,9 +121,7 @@ class MRFMethod:
         params = MRFParams(**{**asdict(params),
                               "scales": pyramid_scales((h, w), params.scales)})
         try:
-            bank = BlurBank.covering(reach, ratio=float(geo["bank_ratio"]),
-                                     sigma_min=float(geo["sigma_min"]),
-                                     truncate=float(geo["truncate"]))
+            bank = bank_covering(reach, geo)
             fusion = FusionParams(int(fus["bins"]), float(fus["min_confidence"]))
         except ValueError as e:
             raise InputError("geometric", str(e)) from None
