@@ -58,6 +58,7 @@ def test_mrf_options_reach_the_parameters(small_dump, tmp_path):
     (["--set", "mrf.lambda=-1"], "mrf.lambda"),
     (["--set", "mrf.levels=many"], "mrf.levels"),
     (["--mrf-optimizer", "bp"], "--mrf-optimizer"),
+    (["--set", "mrf.whole_image_pixels=0", "--set", "mrf.tile_halo=wide"], "mrf.tile_halo"),
 ])
 def test_bad_mrf_options_exit_2_and_leave_nothing(small_dump, tmp_path, capsys, args, field):
     store = tmp_path / "s.zarr"
@@ -82,7 +83,7 @@ def test_mrf_tiles_with_the_exact_halo_equal_the_whole_image(tmp_path):
             "mrf": {"optimizer": optimizer, "levels": 12, "iterations": 2, "quench": 1,
                     "scales": 2, "relax": 2}})
         run_depth(whole, config, quiet=True)
-        config["mrf"]["whole_image_pixels"] = 0
+        config["mrf"].update(whole_image_pixels=0, tile_halo="exact")
         run_depth(tiled, config, quiet=True)
         a, b = zarr.open_group(whole, mode="r"), zarr.open_group(tiled, mode="r")
         assert not b.attrs["dfd"]["arrays"]["depth"]["parameters"]["whole_image"]
@@ -92,6 +93,26 @@ def test_mrf_tiles_with_the_exact_halo_equal_the_whole_image(tmp_path):
         for name in ("pairs/delta_sigma", "pairs/confidence", "depth", "aif"):
             np.testing.assert_allclose(b[name][...], a[name][...], rtol=2e-5, atol=1e-6,
                                        equal_nan=True, err_msg=f"{optimizer} {name}")
+
+
+def test_mrf_tiles_with_the_default_halo_stay_close_to_the_whole_image(tmp_path):
+    """The default capped halo (here 24 px on 40 px tiles) is not exact, but close."""
+    dump = tmp_path / "dump"
+    simulate(SimulationSpec(scene="staircase", texture="gravel", width=120, height=90,
+                            frames=6, seed=4), dump, quiet=True)
+    whole = ingest(dump, tmp_path / "whole.zarr", tile=512, quiet=True)
+    tiled = ingest(dump, tmp_path / "tiled.zarr", tile=40, quiet=True)
+    config = load_pipeline_config(overrides={"depth": {"method": "mrf"},
+                                             "mrf": {"levels": 24, "relax": 8}})
+    run_depth(whole, config, quiet=True)
+    config["mrf"].update(whole_image_pixels=0, tile_halo=24)
+    run_depth(tiled, config, quiet=True)
+    a, b = (open_store(s)["depth"][...] for s in (whole, tiled))
+    truth = np.load(dump / "ground_truth_depth.npy")
+    span = float(truth.max() - truth.min())
+    diff = np.abs(b - a)[np.isfinite(a) & np.isfinite(b)]
+    assert np.mean(diff < 0.01 * span) > 0.99
+    assert open_store(tiled).attrs["dfd"]["arrays"]["depth"]["parameters"]["exact_halo"] > 24
 
 
 def test_bench_mrf_writes_results_tables_and_the_energy_plot(tmp_path):
