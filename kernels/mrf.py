@@ -81,7 +81,7 @@ class MRFParams:
     window_radius: int = 0
     smoothness: float = 12.0  # λ, nats per px² of Δσ difference
     truncation: float = 0.5  # T, px² of Δσ difference where a step starts to cost a flat λT
-    edge_scale: float = 5.0  # line-field cue strength s; 0 switches it off
+    edge_scale: float = 20.0  # line-field cue strength s; 0 switches it off
     optimizer: str = "icm"
     iterations: int = 30  # ICM: sweeps at most; SA: annealing sweeps
     quench: int = 10  # SA: ICM sweeps at most after annealing
