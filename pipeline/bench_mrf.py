@@ -308,7 +308,7 @@ def markdown(result: dict[str, Any]) -> str:
         if r is None:
             return "–"
         ratio = f" ({r['time_ratio']:.1f}×)" if "time_ratio" in r else ""
-        return f"{1000 * r['rms']:.2f} / {r['valid_fraction']:.3f} / {r['seconds']:.0f}{ratio}"
+        return f"{1000 * r['rms']:.2f} / {r['valid_fraction']:.3f} / {r['seconds']:.1f}{ratio}"
 
     for row in result["methods"]:
         lines.append(f"| {row['scene']} | {row['texture']} | {cell(row['geometric'])} | "
