@@ -8,22 +8,16 @@ from typing import Any, ClassVar
 import numpy as np
 
 from kernels import get_backend
-from kernels.fusion import fuse_pair_depths
-from kernels.geometric import GeometricParams, default_k, halo, k_pairs
+from kernels.geometric import GeometricParams, halo
 from kernels.noise import stack_noise_sigma
-from kernels.optics import Sweep, max_abs_delta_sigma
+from kernels.optics import Sweep
 from kernels.scale_space import BlurBank
 from pipeline.calibration import calibrate_blur_slope
-from pipeline.errors import InputError, optics_errors
+from pipeline.errors import InputError
 from pipeline.methods.base import MethodPlan, StackContext
+from pipeline.methods.pairs import FusionParams, PairPlan, fuse_pairs
 from pipeline.store import OutputSpec
-from pipeline.sweeps import is_calibrated, sweep_from_manifest, working_range
-
-
-@dataclass(frozen=True)
-class FusionParams:
-    bins: int = 32
-    min_confidence: float = 0.05
+from pipeline.sweeps import is_calibrated, sweep_from_manifest
 
 
 @dataclass(frozen=True)
@@ -51,11 +45,8 @@ class GeometricTile:
                                      self.params, self.noise_sigma)
         crop = (slice(None),) + inner
         delta, residual = found.delta_sigma[crop], found.residual[crop]
-        depths = np.stack([self.sweep.depth_from_delta_sigma(delta[p], i, j)
-                           for p, (i, j) in enumerate(self.pairs)]).astype(np.float32)
-        pair_conf = np.where(np.isfinite(depths), found.confidence[crop], 0).astype(np.float32)
-        depth, conf = fuse_pair_depths(depths, pair_conf, self.depth_range,
-                                       self.fusion.bins, self.fusion.min_confidence)
+        depths, pair_conf, depth, conf = fuse_pairs(delta, found.confidence[crop], self.sweep,
+                                                    self.pairs, self.depth_range, self.fusion)
         out = {"depth": depth, "confidence": conf, "pairs/depth": depths,
                "pairs/confidence": pair_conf}
         if self.keep_intermediates:
@@ -84,7 +75,7 @@ class GeometricMethod:
     name: ClassVar[str] = "geometric"
 
     def plan(self, context: StackContext, config: dict[str, Any]) -> MethodPlan:
-        n, h, w = context.shape
+        _, h, w = context.shape
         depth_cfg, geo, fus = config["depth"], config["geometric"], config["fusion"]
         calibration = None
         slope = depth_cfg.get("blur_slope")
@@ -93,30 +84,21 @@ class GeometricMethod:
             calibration = calibrate_blur_slope(context, config)
             slope = calibration["blur_slope"]
         sweep = sweep_from_manifest(context.manifest, slope)
-        depth_range = tuple(depth_cfg.get("depth_range") or working_range(context.manifest, sweep))
-        if not depth_range[0] < depth_range[1]:
-            raise InputError("--depth-range", f"inverted range {list(depth_range)}")
-        k = depth_cfg.get("k") or default_k(n)
-        if not 1 <= k < n:
-            raise InputError("--k", f"must be between 1 and {n - 1} for {n} frames, got {k}")
-        pairs = tuple(k_pairs(n, k))
-        with optics_errors():
-            intervals = tuple(sweep.search_interval(i, j, depth_range) for i, j in pairs)
-            reach = max_abs_delta_sigma(sweep, list(pairs), depth_range)
+        pp = PairPlan.of(context, depth_cfg, sweep)
         try:
             params = geometric_params(geo)
-            bank = bank_covering(reach, geo)
-            fusion = FusionParams(int(fus["bins"]), float(fus["min_confidence"]))
+            bank = bank_covering(pp.reach, geo)
+            fusion = FusionParams.from_config(fus)
         except ValueError as e:
             raise InputError("geometric", str(e)) from None
         noise = stack_noise_sigma(context.central_crop())
         compute = GeometricTile(
             backend=depth_cfg["backend"], threads=depth_cfg.get("threads"),
             device=depth_cfg.get("device"), sweep=sweep,
-            pairs=pairs, intervals=intervals, bank=bank, params=params, fusion=fusion,
-            depth_range=depth_range, noise_sigma=noise, scale=context.scale,
+            pairs=pp.pairs, intervals=pp.intervals, bank=bank, params=params, fusion=fusion,
+            depth_range=pp.depth_range, noise_sigma=noise, scale=context.scale,
             keep_intermediates=bool(geo.get("keep_intermediates", True)))
-        p = len(pairs)
+        p = len(pp.pairs)
         outputs = [OutputSpec("depth", (h, w)), OutputSpec("confidence", (h, w), fill_value=0.0),
                    OutputSpec("pairs/depth", (p, h, w)),
                    OutputSpec("pairs/confidence", (p, h, w), fill_value=0.0)]
@@ -124,8 +106,7 @@ class GeometricMethod:
             outputs += [OutputSpec("pairs/delta_sigma", (p, h, w)),
                         OutputSpec("pairs/residual", (p, h, w))]
         parameters = {
-            "k": k, "pairs": [list(pr) for pr in pairs],
-            "intervals": [list(iv) for iv in intervals], "depth_range": list(depth_range),
+            **pp.parameters(),
             "geometric": asdict(params),
             "bank": {"sigmas": list(bank.sigmas), "truncate": bank.truncate,
                      "ratio": float(geo["bank_ratio"])},

@@ -23,17 +23,16 @@ import numpy as np
 
 from kernels import get_backend
 from kernels.focused_image import focused_image
-from kernels.fusion import fuse_pair_depths
-from kernels.geometric import default_k, k_pairs
 from kernels.mrf import MRFParams, halo, mrf_stack, neighbour_contrast, pyramid_scales
 from kernels.noise import stack_noise_sigma
-from kernels.optics import Sweep, max_abs_delta_sigma
+from kernels.optics import Sweep
 from kernels.scale_space import BlurBank
-from pipeline.errors import InputError, optics_errors
+from pipeline.errors import InputError
 from pipeline.methods.base import MethodPlan, StackContext
-from pipeline.methods.geometric import FusionParams, bank_covering
+from pipeline.methods.geometric import bank_covering
+from pipeline.methods.pairs import FusionParams, PairPlan, fuse_pairs
 from pipeline.store import OutputSpec
-from pipeline.sweeps import sweep_from_manifest, working_range
+from pipeline.sweeps import sweep_from_manifest
 
 # [mrf] config keys → MRFParams fields
 _PARAMS = {"levels": "levels", "window_radius": "window_radius", "lambda": "smoothness",
@@ -103,11 +102,8 @@ class MRFTile:
                           workers=self.threads or os.cpu_count() or 1)
         # fused on the whole block: the focused image reads two pixels around each pixel
         delta, residual = found.delta_sigma, found.residual
-        depths = np.stack([self.sweep.depth_from_delta_sigma(delta[p], i, j)
-                           for p, (i, j) in enumerate(self.pairs)]).astype(np.float32)
-        pair_conf = np.where(np.isfinite(depths), found.confidence, 0).astype(np.float32)
-        depth, conf = fuse_pair_depths(depths, pair_conf, self.depth_range,
-                                       self.fusion.bins, self.fusion.min_confidence)
+        depths, pair_conf, depth, conf = fuse_pairs(delta, found.confidence, self.sweep,
+                                                    self.pairs, self.depth_range, self.fusion)
         aif = focused_image(frames, depth, self.sweep)
         crop = (slice(None),) + inner
         return {"depth": depth[inner], "confidence": conf[inner], "aif": aif[inner],
@@ -119,26 +115,17 @@ class MRFMethod:
     name: ClassVar[str] = "mrf"
 
     def plan(self, context: StackContext, config: dict[str, Any]) -> MethodPlan:
-        n, h, w = context.shape
+        _, h, w = context.shape
         depth_cfg, table, geo, fus = (config["depth"], config.get("mrf", {}),
                                       config["geometric"], config["fusion"])
         sweep = sweep_from_manifest(context.manifest, depth_cfg.get("blur_slope"))
-        depth_range = tuple(depth_cfg.get("depth_range") or working_range(context.manifest, sweep))
-        if not depth_range[0] < depth_range[1]:
-            raise InputError("--depth-range", f"inverted range {list(depth_range)}")
-        k = depth_cfg.get("k") or default_k(n)
-        if not 1 <= k < n:
-            raise InputError("--k", f"must be between 1 and {n - 1} for {n} frames, got {k}")
-        pairs = tuple(k_pairs(n, k))
-        with optics_errors():
-            intervals = tuple(sweep.search_interval(i, j, depth_range) for i, j in pairs)
-            reach = max_abs_delta_sigma(sweep, list(pairs), depth_range)
+        pp = PairPlan.of(context, depth_cfg, sweep)
         params = mrf_params(table)
         params = MRFParams(**{**asdict(params),
                               "scales": pyramid_scales((h, w), params.scales)})
         try:
-            bank = bank_covering(reach, geo)
-            fusion = FusionParams(int(fus["bins"]), float(fus["min_confidence"]))
+            bank = bank_covering(pp.reach, geo)
+            fusion = FusionParams.from_config(fus)
         except ValueError as e:
             raise InputError("geometric", str(e)) from None
         crop = context.central_crop()
@@ -146,14 +133,15 @@ class MRFMethod:
         contrast = neighbour_contrast(crop.mean(axis=0))
         compute = MRFTile(
             backend=depth_cfg["backend"], threads=depth_cfg.get("threads"), sweep=sweep,
-            pairs=pairs, intervals=intervals, bank=bank, params=params, fusion=fusion,
-            depth_range=depth_range, noise_sigma=noise, contrast=contrast, scale=context.scale)
+            pairs=pp.pairs, intervals=pp.intervals, bank=bank, params=params, fusion=fusion,
+            depth_range=pp.depth_range, noise_sigma=noise, contrast=contrast,
+            scale=context.scale)
         exact = halo(bank, params)
         whole = h * w <= int(table.get("whole_image_pixels", 1 << 20))
         chunk = int(context.frames.chunks[-1])
         tile = -(-max(h, w) // chunk) * chunk if whole else None
         tile_halo = exact if whole else _tile_halo(table.get("tile_halo", "exact"), exact)
-        p = len(pairs)
+        p = len(pp.pairs)
         outputs = [OutputSpec("depth", (h, w)), OutputSpec("confidence", (h, w), fill_value=0.0),
                    OutputSpec("aif", (h, w)),
                    OutputSpec("pairs/depth", (p, h, w)),
@@ -161,8 +149,7 @@ class MRFMethod:
                    OutputSpec("pairs/delta_sigma", (p, h, w)),
                    OutputSpec("pairs/residual", (p, h, w))]
         parameters = {
-            "k": k, "pairs": [list(pr) for pr in pairs],
-            "intervals": [list(iv) for iv in intervals], "depth_range": list(depth_range),
+            **pp.parameters(),
             "mrf": asdict(params),
             "bank": {"sigmas": list(bank.sigmas), "truncate": bank.truncate,
                      "ratio": float(geo["bank_ratio"])},
