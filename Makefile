@@ -13,7 +13,7 @@ export DFD_CACHE_DIR ?= $(CURDIR)/.cache
 setup: $(STAMP)
 
 # open3d-cpu links libusb-1.0; a fresh Debian has no copy, so install it with apt when root.
-$(STAMP): pyproject.toml constraints.txt
+$(STAMP): pyproject.toml setup.py constraints.txt
 	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0; then \
 	  if [ "$$(id -u)" = 0 ]; then \
 	    echo "setup: installing libusb-1.0-0 for open3d (apt)"; \
@@ -43,7 +43,7 @@ bench: setup
 
 # every real stack in ../shared/data/real with defaults: depth and all-in-focus PNGs in out/real/
 real: setup
-	$(PY) benchmarks/real_data.py --out $(OUT)/real --docs docs/real
+	$(PY) -m benchmarks.real_data --out $(OUT)/real --docs docs/real
 
 lint: setup
 	$(VENV)/bin/ruff check pipeline kernels tests
@@ -60,15 +60,15 @@ big-scan: setup
 	  --size 8192x8192 --frames 13 --mosaic 4 --texture gravel --overwrite
 
 big-run: big-scan
-	$(PY) benchmarks/run_large_scan.py $(BIG)/dump $(BIG) -- $(BIG_DEPTH_ARGS)
+	$(PY) -m benchmarks.run_large_scan $(BIG)/dump $(BIG) -- $(BIG_DEPTH_ARGS)
 
 # Accuracy against ground truth on rendered stacks; writes benchmarks/ACCURACY.md (geometric)
 # and benchmarks/ACCURACY_MRF.md.
 ACCURACY_ARGS ?= --table2
 accuracy: setup
-	$(PY) benchmarks/accuracy.py $(ACCURACY_ARGS)
-	$(PY) benchmarks/accuracy.py --method mrf --out benchmarks/ACCURACY_MRF.md
+	$(PY) -m benchmarks.accuracy $(ACCURACY_ARGS)
+	$(PY) -m benchmarks.accuracy --method mrf --out benchmarks/ACCURACY_MRF.md
 
 # Chunked vs in-memory throughput, workers, tile size; writes benchmarks/SCALING.md.
 bench-scaling: setup
-	$(PY) benchmarks/scaling.py
+	$(PY) -m benchmarks.scaling

@@ -24,11 +24,11 @@ import numpy as np
 from scipy import ndimage
 
 from pipeline.config import load_pipeline_config, merge
-from pipeline.depth import run_depth
-from pipeline.evaluate import depth_metrics
-from pipeline.ingest import ingest
-from pipeline.simulate import SimulationSpec, simulate
-from pipeline.store import open_store
+from pipeline.simulate.focus_stack import SimulationSpec, simulate
+from pipeline.stages.depth import run_depth
+from pipeline.stages.evaluate import depth_metrics
+from pipeline.store.ingest import ingest
+from pipeline.store.layout import open_store
 
 ROOT = Path(__file__).resolve().parents[1]
 CACHE = ROOT / "datasets" / "generated" / "accuracy"
@@ -82,10 +82,10 @@ def main() -> None:
     from kernels import get_backend
 
     args.backend = get_backend(args.backend).name  # the header names what ran
-    from pipeline.cli import _parse_set
+    from pipeline.cli.options import parse_set
 
     config = load_pipeline_config(overrides=merge(
-        {"depth": {"method": args.method, "backend": args.backend}}, _parse_set(tuple(args.set))))
+        {"depth": {"method": args.method, "backend": args.backend}}, parse_set(tuple(args.set))))
     rows = []
     for scene, texture in SCENES:
         store, truth = scene_store(scene, texture)

@@ -1,7 +1,7 @@
 """Benchmarks of ``dfd mesh`` (issue 7 targets); writes benchmarks/MESH.md.
 
 1. **640 × 480 → decimated mesh (≤ 200 k triangles)**, target < 2 s, end to end in
-   :func:`pipeline.mesh.run_mesh` (read, filter, texture, mesh, write PLY), against a plain
+   :func:`pipeline.surface.mesh.run_mesh` (read, filter, texture, mesh, write PLY), against a plain
    baseline in the same run: every valid point through Open3D's statistical and radius outlier
    removal, ``scipy.spatial.Delaunay`` on all of them, quadric decimation to the same triangle
    budget, ``open3d.io.write_triangle_mesh``.
@@ -12,7 +12,7 @@
 Depth maps are the simulator's height maps with 0.5 % noise and 0.1 % spikes, put straight into
 an ingested store (no depth run), so the numbers are about meshing only.
 
-Run: ``.venv/bin/python benchmarks/mesh_bench.py [--quick]``.
+Run: ``.venv/bin/python -m benchmarks.mesh_bench [--quick]``.
 """
 
 from __future__ import annotations
@@ -29,10 +29,9 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from pipeline.simulate.scenes import height_map
 
-from pipeline.simulate import height_map  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 SCALE_MM = 0.0048 / 1.667
 
@@ -88,7 +87,7 @@ def child(args: list[str]) -> dict:
 def worker(kind: str, store: str, out: str) -> None:
     start = time.perf_counter()
     if kind == "ours-grid-full":
-        from pipeline.mesh import MeshOptions, run_mesh
+        from pipeline.surface.mesh import MeshOptions, run_mesh
 
         summary = run_mesh(store, out, MeshOptions(mode="grid", max_triangles=0), quiet=True)
         info = {"vertices": summary["vertices"], "faces": summary["faces"],
@@ -131,7 +130,7 @@ def bench_640(tmp: Path, repeats: int) -> dict:
     from scipy.spatial import Delaunay
 
     from kernels import surface as sf
-    from pipeline.mesh import MeshOptions, run_mesh
+    from pipeline.surface.mesh import MeshOptions, run_mesh
 
     store = synthetic_store(tmp / "s640.zarr", 640, 480)
     ours = []

@@ -22,11 +22,11 @@ from typing import Any
 import numpy as np
 
 from pipeline.config import load_pipeline_config
-from pipeline.depth import run_depth
-from pipeline.evaluate import depth_metrics
-from pipeline.ingest import ingest
-from pipeline.simulate import SimulationSpec, simulate
-from pipeline.store import open_store
+from pipeline.simulate.focus_stack import SimulationSpec, simulate
+from pipeline.stages.depth import run_depth
+from pipeline.stages.evaluate import depth_metrics
+from pipeline.store.ingest import ingest
+from pipeline.store.layout import open_store
 
 ROOT = Path(__file__).resolve().parents[1]
 CACHE = ROOT / "datasets" / "generated" / "real-stacks"
@@ -173,8 +173,8 @@ def image_scores(estimate: np.ndarray, truth: np.ndarray) -> dict[str, float]:
 def run_aif(args: argparse.Namespace) -> dict[str, Any]:
     """PSNR and SSIM against the true sharp texture: sr (ours), pick, argmax. The moving stack
     goes through ``dfd register`` first and its truth is cropped like the registered grid."""
-    from pipeline.aif import run_aif as fuse
-    from pipeline.register import run_register
+    from pipeline.stages.aif import run_aif as fuse
+    from pipeline.stages.register import run_register
 
     rows = []
     for name, spec in AIF_STACKS:
@@ -295,8 +295,8 @@ def run_speed(args: argparse.Namespace) -> dict[str, Any]:
     from kernels import focus as fo
     from kernels import registration as rg
     from kernels.noise import stack_noise_sigma
-    from pipeline.aif import run_aif as fuse
-    from pipeline.register import run_register
+    from pipeline.stages.aif import run_aif as fuse
+    from pipeline.stages.register import run_register
 
     dump = rendered("speed41-400", SPEED_SPEC)
     store = stored(dump)

@@ -24,13 +24,13 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.config import load_pipeline_config, merge
-from pipeline.depth import run_depth
-from pipeline.ingest import ingest
 from pipeline.methods import get_method
 from pipeline.methods.base import StackContext
-from pipeline.scheduling import available_cores
-from pipeline.simulate import SimulationSpec, simulate
-from pipeline.store import dfd_attrs, open_store
+from pipeline.scheduling.schedulers import available_cores
+from pipeline.simulate.focus_stack import SimulationSpec, simulate
+from pipeline.stages.depth import run_depth
+from pipeline.store.ingest import ingest
+from pipeline.store.layout import dfd_attrs, open_store
 
 ROOT = Path(__file__).resolve().parents[1]
 WORK = ROOT / "datasets" / "generated" / "scaling"

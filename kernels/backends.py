@@ -26,14 +26,14 @@ BACKENDS = ("numpy", "taichi", "opencl")
 # operation -> backend -> "module:function"
 OPERATIONS: dict[str, dict[str, str]] = {
     "search_stack": {
-        "numpy": "kernels.geometric:search_stack",
-        "taichi": "kernels.geometric_taichi:search_stack",
-        "opencl": "kernels.geometric_opencl:search_stack",
+        "numpy": "kernels.geometric.reference:search_stack",
+        "taichi": "kernels.geometric.taichi:search_stack",
+        "opencl": "kernels.geometric.opencl:search_stack",
     },
     "mrf_solve": {
-        "numpy": "kernels.mrf:solve",
-        "taichi": "kernels.mrf_taichi:solve",
-        "opencl": "kernels.mrf_opencl:solve",
+        "numpy": "kernels.mrf.reference:solve",
+        "taichi": "kernels.mrf.taichi:solve",
+        "opencl": "kernels.mrf.opencl:solve",
     },
 }
 

@@ -1,7 +1,7 @@
 """Process-wide set-up of the fast backends: Taichi and OpenCL start once, lazily, and cache.
 
-- Compiled kernels are cached under one project-local directory (``DFD_CACHE_DIR``, default
-  ``<repo>/.cache``): Taichi's offline cache, PyOpenCL's binary cache and PoCL's kernel cache.
+- Compiled kernels are cached under one project-local directory (``DFD_CACHE_DIR``; ``make``
+  sets it to the checkout's ``.cache``): Taichi's offline cache, PyOpenCL's binary cache and PoCL's kernel cache.
 - ``threads`` caps CPU threads (Taichi ``cpu_max_num_threads``, PoCL ``POCL_CPU_MAX_CU_COUNT``,
   called ``POCL_MAX_PTHREAD_COUNT`` before PoCL 4), so several Dask workers never oversubscribe
   the cores. PoCL reads it when the process first uses OpenCL.
@@ -30,7 +30,10 @@ class BackendUnavailable(RuntimeError):
 
 
 def cache_dir(kind: str) -> Path:
-    root = Path(os.environ.get("DFD_CACHE_DIR", Path(__file__).resolve().parents[1] / ".cache"))
+    """``DFD_CACHE_DIR/kind`` (the Makefile sets it to the checkout's ``.cache``); otherwise
+    ``$XDG_CACHE_HOME/dfd/kind``, by default ``~/.cache/dfd/kind``."""
+    default = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "dfd"
+    root = Path(os.environ.get("DFD_CACHE_DIR") or default)
     path = root / kind
     path.mkdir(parents=True, exist_ok=True)
     return path

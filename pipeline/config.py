@@ -9,12 +9,15 @@ from __future__ import annotations
 
 import copy
 import tomllib
+from importlib.resources import files
 from pathlib import Path
 from typing import Any
 
 from pipeline.errors import InputError
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+# configs/ ships as the package data ``pipeline.configs`` (setup.py): found in a checkout and in
+# an installed wheel alike.
+CONFIG_DIR = Path(str(files("pipeline.configs")))
 
 
 def _resolve(kind: str, name_or_path: str) -> Path:

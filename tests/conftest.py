@@ -11,7 +11,7 @@ import pytest
 import tifffile
 
 from pipeline.cli import main
-from pipeline.simulate import SimulationSpec, simulate
+from pipeline.simulate.focus_stack import SimulationSpec, simulate
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 

@@ -9,8 +9,8 @@ import zarr
 from scipy import ndimage
 
 from kernels import aif
-from pipeline.simulate import SimulationSpec, simulate
-from pipeline.store import open_store
+from pipeline.simulate.focus_stack import SimulationSpec, simulate
+from pipeline.store.layout import open_store
 from tests.conftest import run_cli
 
 

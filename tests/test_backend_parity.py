@@ -14,15 +14,15 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from kernels import geometric as geo
 from kernels.backends import BACKENDS, get_backend
 from kernels.fusion import fuse_pair_depths
+from kernels.geometric import reference as geo
+from kernels.geometric.plan import level_table, reflect_index
 from kernels.noise import stack_noise_sigma
 from kernels.optics import ImageDistanceSweep, StageSweep, ThinLens, max_abs_delta_sigma
 from kernels.render import defocus, sensor_noise
 from kernels.runtime import BackendUnavailable
 from kernels.scale_space import BlurBank
-from kernels.search_plan import level_table, reflect_index
 from tests.conftest import run_cli
 
 FAST = [b for b in BACKENDS if b != "numpy"]
@@ -116,7 +116,7 @@ def test_backend_matches_reference(backend, seed, shape, stage):
 def test_opencl_vector_widths_match_reference(width, monkeypatch):
     """The GPU code path (one column per work-item) and the AVX2 one, run on this CPU."""
     pytest.importorskip("pyopencl")
-    import kernels.geometric_opencl as gocl
+    import kernels.geometric.opencl as gocl
 
     try:
         gocl.describe()
@@ -164,7 +164,7 @@ def _taichi_gpu_probe(arch: str) -> subprocess.CompletedProcess:
 @pytest.mark.parametrize("arch", ["cuda", "vulkan"])
 def test_missing_taichi_gpu_is_an_error_not_a_fallback(arch):
     pytest.importorskip("taichi")
-    from kernels.geometric_taichi import devices
+    from kernels.geometric.taichi import devices
 
     if next(d for d in devices() if d["select"] == arch)["available"]:
         pytest.skip(f"this machine has {arch}; the missing-device path cannot be tested")
@@ -184,7 +184,7 @@ def test_unknown_taichi_device_is_refused():
 @pytest.mark.parametrize("device", ["gpu", "no-such-device-name", "7:3"])
 def test_missing_opencl_device_raises_backend_unavailable(device):
     pytest.importorskip("pyopencl")
-    from kernels.geometric_opencl import devices
+    from kernels.geometric.opencl import devices
 
     if device == "gpu" and any(d["type"] == "gpu" for d in devices()):
         pytest.skip("this machine has an OpenCL GPU")
@@ -196,7 +196,7 @@ def test_missing_opencl_device_raises_backend_unavailable(device):
 
 def test_dfd_depth_with_a_missing_device_exits_2(small_dump, tmp_path, capsys):
     pytest.importorskip("pyopencl")
-    from kernels.geometric_opencl import devices
+    from kernels.geometric.opencl import devices
 
     if any(d["type"] == "gpu" for d in devices()):
         pytest.skip("this machine has an OpenCL GPU")
@@ -273,9 +273,9 @@ def test_tiled_depth_matches_whole_image(backend, tmp_path):
     import zarr
 
     from pipeline.config import load_pipeline_config
-    from pipeline.depth import run_depth
-    from pipeline.ingest import ingest
-    from pipeline.simulate import SimulationSpec, simulate
+    from pipeline.simulate.focus_stack import SimulationSpec, simulate
+    from pipeline.stages.depth import run_depth
+    from pipeline.store.ingest import ingest
 
     dump = tmp_path / "dump"
     simulate(SimulationSpec(scene="staircase", texture="brick", width=101, height=77,

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from kernels import baseline_opencv
+from benchmarks import baseline_opencv
+from benchmarks import search as bench
 from kernels.backends import get_backend
 from kernels.runtime import BackendUnavailable
-from pipeline import bench
 from tests.conftest import run_cli
 
 
@@ -32,7 +32,12 @@ def test_baseline_recovers_a_uniform_relative_blur(true_ds):
 def tiny_stack():
     """A 13-frame gradient stack of the demo optics, rendered at 96×72 (not cached)."""
     from kernels.render import defocus, sensor_noise
-    from pipeline.simulate import SimulationSpec, _scene_depths, height_map, load_texture
+    from pipeline.simulate.focus_stack import (
+        SimulationSpec,
+        _scene_depths,
+        height_map,
+        load_texture,
+    )
 
     spec = SimulationSpec(width=96, height=72)
     shape = (72, 96)

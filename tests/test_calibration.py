@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from kernels.calibration import fit_blur_slope
-from kernels.geometric import k_pairs
-from pipeline.simulate import SimulationSpec, simulate
-from pipeline.store import open_store
+from kernels.geometric.reference import k_pairs
+from pipeline.simulate.focus_stack import SimulationSpec, simulate
+from pipeline.store.layout import open_store
 from tests.conftest import run_cli
 
 

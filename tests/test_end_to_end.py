@@ -9,10 +9,10 @@ import pytest
 import zarr
 
 from pipeline.config import load_pipeline_config
-from pipeline.depth import run_depth
-from pipeline.ingest import ingest
-from pipeline.simulate import SimulationSpec, simulate
-from pipeline.store import open_store
+from pipeline.simulate.focus_stack import SimulationSpec, simulate
+from pipeline.stages.depth import run_depth
+from pipeline.store.ingest import ingest
+from pipeline.store.layout import open_store
 from tests.conftest import run_cli
 
 

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from kernels import geometric as geo
 from kernels.fusion import fuse_pair_depths
+from kernels.geometric import reference as geo
 from kernels.scale_space import BlurBank, blur, blur_levels, gaussian_kernel, kernel_variance
 
 

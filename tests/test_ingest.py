@@ -7,9 +7,9 @@ import pytest
 import tifffile
 import zarr
 
-from pipeline.dump import natural_key, open_dump
-from pipeline.ingest import ingest
-from pipeline.store import open_store
+from pipeline.store.dump import natural_key, open_dump
+from pipeline.store.ingest import ingest
+from pipeline.store.layout import open_store
 from tests.conftest import SHARED_DATA, write_frames
 
 
@@ -102,7 +102,7 @@ def test_overwrite_is_needed_to_replace(small_dump, tmp_path):
 
 
 def test_crash_mid_ingest_leaves_no_store(small_dump, tmp_path, monkeypatch):
-    import pipeline.dump as dump_mod
+    import pipeline.store.dump as dump_mod
 
     calls = {"n": 0}
     original = dump_mod.Acquisition.read_frame

@@ -14,13 +14,13 @@ from scipy.sparse.csgraph import connected_components
 
 from kernels import surface as sf
 from pipeline.config import load_pipeline_config
-from pipeline.depth import run_depth
-from pipeline.ingest import ingest
-from pipeline.mesh import MeshOptions, run_mesh, surface_texture
-from pipeline.mesh_grid import GridMeshSource
-from pipeline.mesh_io import MeshData
-from pipeline.simulate import SimulationSpec, simulate
-from pipeline.surface_eval import surface_errors, true_surface
+from pipeline.simulate.focus_stack import SimulationSpec, simulate
+from pipeline.stages.depth import run_depth
+from pipeline.store.ingest import ingest
+from pipeline.surface.evaluate import surface_errors, true_surface
+from pipeline.surface.grid import GridMeshSource
+from pipeline.surface.mesh import MeshOptions, run_mesh, surface_texture
+from pipeline.surface.mesh_io import MeshData
 from tests import plain_mesh_readers as plain
 from tests.conftest import run_cli
 
@@ -148,7 +148,7 @@ def textured(tmp_path_factory):
 
 
 def _aif_rgb(aif):
-    from pipeline.mesh import display_uint8
+    from pipeline.surface.mesh import display_uint8
 
     return display_uint8(aif)
 
@@ -282,7 +282,7 @@ def test_full_resolution_grid_and_decimation(textured, tmp_path):
 
 def test_texture_falls_back_to_the_nearest_focused_frame(rendered):
     """Without an ``aif``, each pixel takes the frame focused nearest its estimated depth."""
-    from pipeline.mesh import display_uint8, focus_positions
+    from pipeline.surface.mesh import display_uint8, focus_positions
 
     dump, store = rendered["dome"]
     g = zarr.open_group(store, mode="r")
@@ -346,7 +346,7 @@ def test_preview_is_a_picture(textured, tmp_path, capsys):
 
 
 def test_auto_exaggeration():
-    from pipeline.preview import auto_exaggeration, nice_number
+    from pipeline.surface.preview import auto_exaggeration, nice_number
 
     rng = np.random.default_rng(0)
     xy = rng.random((1000, 2)) * 5.0
@@ -425,7 +425,7 @@ def test_bad_input(bare_store, textured, tmp_path, capsys):
 
 def test_a_crash_leaves_no_half_written_mesh(textured, tmp_path, monkeypatch):
     store, _ = textured
-    import pipeline.mesh_io as mio
+    import pipeline.surface.mesh_io as mio
 
     old = tmp_path / "m.ply"
     old.write_bytes(b"previous mesh")

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from kernels import get_backend, mrf
+from kernels import get_backend
+from kernels.mrf import reference as mrf
 from kernels.runtime import BackendUnavailable
 from tests.test_mrf_reference import random_model
 
@@ -63,7 +64,7 @@ def test_coarse_to_fine_is_identical(fast_solve):
 
 
 def test_unknown_devices_are_a_clear_error():
-    from kernels import mrf_taichi
+    from kernels.mrf import taichi as mrf_taichi
 
     model = random_model(3, 3, 2)
     with pytest.raises(BackendUnavailable, match="taichi device"):

@@ -9,10 +9,10 @@ import pytest
 import zarr
 
 from pipeline.config import load_pipeline_config
-from pipeline.depth import run_depth
-from pipeline.ingest import ingest
-from pipeline.simulate import SimulationSpec, simulate
-from pipeline.store import open_store
+from pipeline.simulate.focus_stack import SimulationSpec, simulate
+from pipeline.stages.depth import run_depth
+from pipeline.store.ingest import ingest
+from pipeline.store.layout import open_store
 from tests.conftest import run_cli
 
 FAST = ["--set", "mrf.levels=24", "--set", "mrf.relax=8"]
@@ -116,7 +116,7 @@ def test_mrf_tiles_with_the_default_halo_stay_close_to_the_whole_image(tmp_path)
 
 
 def test_bench_mrf_writes_results_tables_and_the_energy_plot(tmp_path):
-    from pipeline.bench_mrf import bench_mrf
+    from benchmarks.mrf import bench_mrf
 
     out = tmp_path / "bench"
     result = bench_mrf(out, tmp_path / "data", scenes=("staircase",), textures=("gravel",),

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from kernels import geometric as geo
-from kernels import mrf
 from kernels.focused_image import focused_image
+from kernels.geometric import reference as geo
+from kernels.mrf import reference as mrf
 from kernels.scale_space import BlurBank, blur_levels
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.store import open_store
+from pipeline.store.layout import open_store
 from tests.conftest import SHARED_DATA, run_cli
 
 

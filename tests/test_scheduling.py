@@ -16,11 +16,11 @@ import pytest
 import zarr
 
 from pipeline.config import load_pipeline_config
-from pipeline.depth import run_depth
-from pipeline.ingest import ingest
-from pipeline.scheduling import Scheduling
-from pipeline.simulate import SimulationSpec, simulate
-from pipeline.store import StagedOutputs, open_store
+from pipeline.scheduling.schedulers import Scheduling
+from pipeline.simulate.focus_stack import SimulationSpec, simulate
+from pipeline.stages.depth import run_depth
+from pipeline.store.ingest import ingest
+from pipeline.store.layout import StagedOutputs, open_store
 
 NAMES = ("depth", "confidence", "pairs/delta_sigma", "pairs/confidence")
 # Scheduling is what is tested here: the slow reference backend keeps runs long enough to be
@@ -88,7 +88,7 @@ def test_conflicting_cluster_options_are_refused():
 
 
 def test_unaligned_tile_write_is_an_error(tiled, tmp_path):
-    from pipeline.store import OutputSpec
+    from pipeline.store.layout import OutputSpec
 
     store = _fresh(tiled[0], tmp_path)
     staged = StagedOutputs(store, "probe", [OutputSpec("x", (144, 160))], 48, {}, False)
@@ -159,7 +159,7 @@ def test_local_cluster_survives_a_killed_worker(tiled, tmp_path):
 
 def test_two_runs_on_one_store_are_refused(tiled, tmp_path):
     from pipeline.errors import InputError
-    from pipeline.store import OutputSpec
+    from pipeline.store.layout import OutputSpec
 
     store = _fresh(tiled[0], tmp_path)
     first = StagedOutputs(store, "depth", [OutputSpec("x", (144, 160))], 48, {}, False)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.store import open_store
+from pipeline.store.layout import open_store
 
 WRITER = r"""
 import shutil, sys, time

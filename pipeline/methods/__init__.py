@@ -9,7 +9,7 @@ from pipeline.methods.base import DepthMethod, MethodPlan
 from pipeline.methods.dff import DffMethod
 from pipeline.methods.geometric import GeometricMethod
 from pipeline.methods.mrf import MRFMethod
-from pipeline.sweeps import is_calibrated
+from pipeline.store.sweeps import is_calibrated
 
 METHODS: dict[str, type[DepthMethod]] = {
     GeometricMethod.name: GeometricMethod,

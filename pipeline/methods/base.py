@@ -9,7 +9,7 @@ from typing import Any, ClassVar, Protocol
 import numpy as np
 import zarr
 
-from pipeline.store import OutputSpec
+from pipeline.store.layout import OutputSpec
 
 TileCompute = Callable[[np.ndarray, tuple[slice, slice]], dict[str, np.ndarray]]
 

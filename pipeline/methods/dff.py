@@ -24,7 +24,7 @@ from kernels.noise import stack_noise_sigma
 from kernels.optics import ThinLens
 from pipeline.errors import InputError, optics_errors
 from pipeline.methods.base import MethodPlan, StackContext
-from pipeline.store import OutputSpec
+from pipeline.store.layout import OutputSpec
 
 
 def focus_positions(manifest: dict[str, Any]) -> np.ndarray:

@@ -8,16 +8,16 @@ from typing import Any, ClassVar
 import numpy as np
 
 from kernels import get_backend
-from kernels.geometric import GeometricParams, halo
+from kernels.geometric.reference import GeometricParams, halo
 from kernels.noise import stack_noise_sigma
 from kernels.optics import Sweep
 from kernels.scale_space import BlurBank
-from pipeline.calibration import calibrate_blur_slope
 from pipeline.errors import InputError
 from pipeline.methods.base import MethodPlan, StackContext
+from pipeline.methods.calibration import calibrate_blur_slope
 from pipeline.methods.pairs import FusionParams, PairPlan, fuse_pairs
-from pipeline.store import OutputSpec
-from pipeline.sweeps import is_calibrated, sweep_from_manifest
+from pipeline.store.layout import OutputSpec
+from pipeline.store.sweeps import is_calibrated, sweep_from_manifest
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """``--method mrf``: the MAP blur field of each K-pair (§2.1), Eq. 29 per pair, K-pair fusion.
 
 The MRF couples every pixel to its neighbours, so a tile is only exact with a halo as wide as
-the optimiser's reach (:func:`kernels.mrf.halo`: the blur bank and window, two pixels per sweep
+the optimiser's reach (:func:`kernels.mrf.reference.halo`: the blur bank and window, two pixels per sweep
 on each pyramid level scaled by the level, and the relaxation). That reach is most of a normal
 image, so the method runs on the whole image as one tile when it has at most
 ``mrf.whole_image_pixels`` pixels (memory grows as pixels × levels: about 2.7 kB per pixel and
@@ -23,7 +23,7 @@ import numpy as np
 
 from kernels import get_backend
 from kernels.focused_image import focused_image
-from kernels.mrf import MRFParams, halo, mrf_stack, neighbour_contrast, pyramid_scales
+from kernels.mrf.reference import MRFParams, halo, mrf_stack, neighbour_contrast, pyramid_scales
 from kernels.noise import stack_noise_sigma
 from kernels.optics import Sweep
 from kernels.scale_space import BlurBank
@@ -31,8 +31,8 @@ from pipeline.errors import InputError
 from pipeline.methods.base import MethodPlan, StackContext
 from pipeline.methods.geometric import bank_covering
 from pipeline.methods.pairs import FusionParams, PairPlan, fuse_pairs
-from pipeline.store import OutputSpec
-from pipeline.sweeps import sweep_from_manifest
+from pipeline.store.layout import OutputSpec
+from pipeline.store.sweeps import sweep_from_manifest
 
 # [mrf] config keys → MRFParams fields
 _PARAMS = {"levels": "levels", "window_radius": "window_radius", "lambda": "smoothness",

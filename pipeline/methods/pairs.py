@@ -9,11 +9,11 @@ from typing import Any
 import numpy as np
 
 from kernels.fusion import fuse_pair_depths
-from kernels.geometric import default_k, k_pairs
+from kernels.geometric.reference import default_k, k_pairs
 from kernels.optics import Sweep, max_abs_delta_sigma
 from pipeline.errors import InputError, optics_errors
 from pipeline.methods.base import StackContext
-from pipeline.sweeps import working_range
+from pipeline.store.sweeps import working_range
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,1 @@
+"""Presets shipped with dfd: ``optics/*.toml`` and ``pipeline/*.toml`` (package ``pipeline.configs``)."""

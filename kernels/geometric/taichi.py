@@ -1,0 +1,417 @@
+"""The Δσ search of :mod:`kernels.geometric.reference` in Taichi (``ti.cpu`` by default; CUDA or Vulkan).
+
+Same arguments and answer as :func:`kernels.geometric.reference.search_stack`, organised as
+:mod:`kernels.geometric.plan` describes: per strip of output rows, every frame's bank levels once
+(vertical then horizontal pass), then per pair the windowed moments ``P``, ``R`` (vertical
+running sums, horizontal sums) and the search. Loops over columns run in blocks of
+``BLOCK`` unrolled lanes, which is how Taichi's CPU code generator vectorises best.
+
+The search per pixel follows the reference, with the shortcuts that do not change its answer:
+the ends of a level's grid are the previous level's neighbours of its minimum (their Φ is known),
+and where a level's interval lies within two bank intervals the moments are read once for the
+level instead of once per candidate.
+
+Device: ``None``/``"cpu"``, ``"cuda"`` or ``"vulkan"``; a missing GPU raises
+:class:`kernels.runtime.BackendUnavailable` (no silent fallback). Every launch holds
+:func:`kernels.runtime.taichi_lock`.
+"""
+
+# No "from __future__ import annotations": Taichi reads the kernels' annotations as objects.
+
+import functools
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from kernels.geometric.plan import (
+    FramePlanes,
+    level_table,
+    padded_rows_cols,
+    plan_stack,
+    quantum_scale,
+)
+from kernels.geometric.reference import GeometricParams, StackSearch, select_stack_windows
+from kernels.runtime import BackendUnavailable, init_taichi, taichi_info, taichi_lock
+from kernels.scale_space import BlurBank
+
+BLOCK = 16  # columns per unrolled block
+STRIP_ROWS = 64  # output rows per strip on the CPU
+STRIP_BUDGET = 256 << 20  # bytes of intermediate arrays per strip
+
+
+def _arch(device: str | None) -> str:
+    arch = (device or "cpu").lower()
+    if arch not in ("cpu", "cuda", "vulkan"):
+        raise BackendUnavailable(f"taichi device must be cpu, cuda or vulkan, got {device!r}")
+    return arch
+
+
+@functools.cache
+def _kernels(ti: Any) -> dict[str, Any]:
+    """The Taichi kernels, defined once the runtime is initialised."""
+    nd = ti.types.ndarray
+    f32, i32 = ti.f32, ti.i32
+
+    @ti.kernel
+    def vertical_blur(src: nd(dtype=f32, ndim=3), out: nd(dtype=f32, ndim=3),
+                      z_frame: nd(dtype=i32, ndim=1), z_level: nd(dtype=i32, ndim=1),
+                      taps: nd(dtype=f32, ndim=1), tap_offset: nd(dtype=i32, ndim=1),
+                      tap_radius: nd(dtype=i32, ndim=1), n_z: i32, rows: i32, blocks: i32,
+                      row0: i32):
+        # out[z, r, c]: vertical pass of level row r at input column c
+        for z, r, b in ti.ndrange(n_z, rows, blocks):
+            f, k = z_frame[z], z_level[z]
+            rk, off = tap_radius[k], tap_offset[k]
+            acc = ti.Vector.zero(f32, BLOCK)
+            for t in range(2 * rk + 1):
+                w = taps[off + t]
+                y = r + row0 + t - rk
+                for j in ti.static(range(BLOCK)):
+                    acc[j] += w * src[f, y, b * BLOCK + j]
+            for j in ti.static(range(BLOCK)):
+                out[z, r, b * BLOCK + j] = acc[j]
+
+    @ti.kernel
+    def horizontal_blur(vert: nd(dtype=f32, ndim=3), lev: nd(dtype=f32, ndim=3),
+                        z_level: nd(dtype=i32, ndim=1), taps: nd(dtype=f32, ndim=1),
+                        tap_offset: nd(dtype=i32, ndim=1), tap_radius: nd(dtype=i32, ndim=1),
+                        n_z: i32, rows: i32, blocks: i32, col0: i32):
+        # lev[z, r, c] = Σ_t g[t]·vert[z, r, c + col0 + t - rk]
+        for z, r, b in ti.ndrange(n_z, rows, blocks):
+            k = z_level[z]
+            rk, off = tap_radius[k], tap_offset[k]
+            acc = ti.Vector.zero(f32, BLOCK)
+            for t in range(2 * rk + 1):
+                w = taps[off + t]
+                c = b * BLOCK + col0 + t - rk
+                for j in ti.static(range(BLOCK)):
+                    acc[j] += w * vert[z, r, c + j]
+            for j in ti.static(range(BLOCK)):
+                lev[z, r, b * BLOCK + j] = acc[j]
+
+    @ti.func
+    def qsq(x: f32, qscale: f32) -> ti.i64:
+        """A square in integer quanta (search_plan.quantum_scale): exact sliding sums."""
+        return ti.cast(x * x * qscale, ti.i64)
+
+    @ti.kernel
+    def vertical_sums(lev: nd(dtype=f32, ndim=3), vs_p: nd(dtype=ti.i64, ndim=3),
+                      vs_r: nd(dtype=ti.i64, ndim=3), neg_src: i32, neg_tgt: i32, n_neg: i32,
+                      pos_src: i32, pos_tgt: i32, n_pos: i32, rows_out: i32, blocks: i32,
+                      wr: i32, qscale: f32):
+        # vs_p[z, r, c] = Σ_{q=r}^{r+2wr} (L_k − T)²[q, c], vs_r likewise with (L_{k+1} − L_k)²,
+        # in integer quanta
+        for z, b in ti.ndrange(n_neg + n_pos, blocks):
+            neg = z < n_neg
+            k = z if neg else z - n_neg
+            n = n_neg if neg else n_pos
+            src = (neg_src if neg else pos_src) + k
+            tgt = neg_tgt if neg else pos_tgt
+            with_r = k + 1 < n
+            sp = ti.Vector.zero(ti.i64, BLOCK)
+            sr = ti.Vector.zero(ti.i64, BLOCK)
+            for q in range(2 * wr):
+                for j in ti.static(range(BLOCK)):
+                    c = b * BLOCK + j
+                    sp[j] += qsq(lev[src, q, c] - lev[tgt, q, c], qscale)
+                    if with_r:
+                        sr[j] += qsq(lev[src + 1, q, c] - lev[src, q, c], qscale)
+            for r in range(rows_out):
+                qn = r + 2 * wr
+                for j in ti.static(range(BLOCK)):
+                    c = b * BLOCK + j
+                    sp[j] += qsq(lev[src, qn, c] - lev[tgt, qn, c], qscale)
+                    vs_p[z, r, c] = sp[j]
+                    sp[j] -= qsq(lev[src, r, c] - lev[tgt, r, c], qscale)
+                    if with_r:
+                        sr[j] += qsq(lev[src + 1, qn, c] - lev[src, qn, c], qscale)
+                        vs_r[z, r, c] = sr[j]
+                        sr[j] -= qsq(lev[src + 1, r, c] - lev[src, r, c], qscale)
+                    else:
+                        vs_r[z, r, c] = 0
+
+    @ti.kernel
+    def horizontal_sums(vs_p: nd(dtype=ti.i64, ndim=3), vs_r: nd(dtype=ti.i64, ndim=3),
+                        mom_p: nd(dtype=f32, ndim=3), mom_r: nd(dtype=f32, ndim=3), n_z: i32,
+                        rows_out: i32, width: i32, wr: i32, qscale: f32):
+        # mom[z, r, x] = Σ_{i=0}^{2wr} vs[z, r, x + i], an exact integer running sum along the row
+        for z, r in ti.ndrange(n_z, rows_out):
+            sp, sr = ti.cast(0, ti.i64), ti.cast(0, ti.i64)
+            for i in range(2 * wr):
+                sp += vs_p[z, r, i]
+                sr += vs_r[z, r, i]
+            for x in range(width):
+                sp += vs_p[z, r, x + 2 * wr]
+                sr += vs_r[z, r, x + 2 * wr]
+                mom_p[z, r, x] = ti.cast(sp, f32) / qscale
+                mom_r[z, r, x] = ti.cast(sr, f32) / qscale
+                sp -= vs_p[z, r, x]
+                sr -= vs_r[z, r, x]
+
+    @ti.func
+    def candidate(c: f32, n_neg: i32, n_pos: i32, var: ti.template(), inv_dt: ti.template(),
+                  ktable: ti.template(), ncell: i32, inv_cell: f32):
+        """(k, z, a) of a candidate: table, one step, clamp (search_plan.level_table)."""
+        t = c * c
+        pos = c >= 0.0
+        ci = ti.min(ti.cast(ti.abs(c) * inv_cell, i32), ncell - 1)
+        k = ktable[ci]
+        if var[k + 1] <= t:
+            k += 1
+        k = ti.min(k, (n_pos if pos else n_neg) - 2)
+        a = ti.math.clamp((t - var[k]) * inv_dt[k], 0.0, 1.0)
+        return k, (n_neg if pos else 0) + k, a
+
+    @ti.kernel
+    def search(mom_p: nd(dtype=f32, ndim=3), mom_r: nd(dtype=f32, ndim=3),
+               var: nd(dtype=f32, ndim=1), inv_dt: nd(dtype=f32, ndim=1),
+               ktable: nd(dtype=i32, ndim=1), ncell: i32, inv_cell: f32, n_neg: i32,
+               n_pos: i32, alpha: f32, beta: f32, points: i32, levels: i32,
+               noise_floor: f32, noise_var: f32, inv_span2: f32, area: f32, rows_out: i32,
+               width: i32, out_delta: nd(dtype=f32, ndim=3), out_resid: nd(dtype=f32, ndim=3),
+               out_conf: nd(dtype=f32, ndim=3), pair: i32, out_row0: i32):
+        for r, x in ti.ndrange(rows_out, width):
+            lo, hi = alpha, beta
+            delta, phi_min, mean0 = alpha, 0.0, 0.0
+            z_best, k_best = 0, 0
+            lv, rv = 0.0, 0.0  # Φ at the ends of the next level's grid
+            lz, lk, rz, rk = 0, 0, 0, 0
+            for level in range(levels):
+                step = (hi - lo) / points
+                best_v, best, zb, kb = ti.math.inf, 0, 0, 0
+                nlv, nlz, nlk, nrv, nrz, nrk = 0.0, 0, 0, 0.0, 0, 0
+                pv, pz, pk = 0.0, 0, 0
+                want_right = False
+                total = 0.0
+                # the fast path: every inner candidate lies within two bank intervals
+                kd = rk - lk
+                near = level >= 1 and (lz < n_neg) == (rz < n_neg) and -1 <= kd <= 1
+                k0 = rk if kd < 0 else lk
+                z0 = rz if kd < 0 else lz
+                two = kd != 0
+                var0, var1, idt0, idt1 = 0.0, 0.0, 0.0, 0.0
+                p0, p1, p2, r0, r1 = 0.0, 0.0, 0.0, 0.0, 0.0
+                if near:
+                    var0, var1 = var[k0], var[k0 + 1]
+                    idt0, idt1 = inv_dt[k0], inv_dt[k0 + 1]
+                    p0, p1 = mom_p[z0, r, x], mom_p[z0 + 1, r, x]
+                    p2 = p1
+                    if two:
+                        p2 = mom_p[z0 + 2, r, x]
+                    r0, r1 = mom_r[z0, r, x], mom_r[z0 + 1, r, x]
+                c = lo
+                for i in range(points + 1):
+                    v, zi, ki = 0.0, 0, 0
+                    if level > 0 and i == 0:
+                        v, zi, ki = lv, lz, lk
+                    elif level > 0 and i == points:
+                        v, zi, ki = rv, rz, rk
+                    elif near:
+                        t = c * c
+                        up = two and t >= var1
+                        a = ti.math.clamp((t - (var1 if up else var0)) * (idt1 if up else idt0),
+                                          0.0, 1.0)
+                        v = ((1.0 - a) * (p1 if up else p0) + a * (p2 if up else p1)
+                             - a * (1.0 - a) * (r1 if up else r0))
+                        zi = z0 + 1 if up else z0
+                        ki = k0 + 1 if up else k0
+                    else:
+                        kc, zc, a = candidate(c, n_neg, n_pos, var, inv_dt, ktable, ncell,
+                                              inv_cell)
+                        v = ((1.0 - a) * mom_p[zc, r, x] + a * mom_p[zc + 1, r, x]
+                             - a * (1.0 - a) * mom_r[zc, r, x])
+                        zi, ki = zc, kc
+                    total += v
+                    if want_right:
+                        nrv, nrz, nrk = v, zi, ki
+                    want_right = v < best_v
+                    if want_right:
+                        nlv, nlz, nlk = pv, pz, pk
+                        best_v, best, zb, kb = v, i, zi, ki
+                    pv, pz, pk = v, zi, ki
+                    c += step
+                if level == 0:
+                    mean0 = total / (points + 1)
+                phi_min, z_best, k_best = best_v, zb, kb
+                if best > 0:
+                    lv, lz, lk = nlv, nlz, nlk
+                else:
+                    lv, lz, lk = best_v, zb, kb
+                if best < points:
+                    rv, rz, rk = nrv, nrz, nrk
+                else:
+                    rv, rz, rk = best_v, zb, kb
+                below = ti.max(best - 1, 0)
+                lo += step * below
+                delta = lo + step * (best - below)
+                hi = lo + step * (ti.min(best + 1, points) - below)
+            idt = inv_dt[k_best]
+            slope = mom_r[z_best, r, x] * idt * idt
+            contrast = ti.math.clamp((mean0 - phi_min) / (mean0 + noise_floor + 1e-30), 0.0, 1.0)
+            resid = phi_min / area
+            var_u = ti.max(resid, noise_var) / ti.max(slope, 1e-30)
+            out_delta[pair, out_row0 + r, x] = delta
+            out_resid[pair, out_row0 + r, x] = resid
+            out_conf[pair, out_row0 + r, x] = contrast / (1.0 + var_u * inv_span2)
+
+    return {"vertical_blur": vertical_blur, "horizontal_blur": horizontal_blur,
+            "vertical_sums": vertical_sums, "horizontal_sums": horizontal_sums,
+            "search": search}
+
+
+def search_stack(
+    frames: np.ndarray,
+    pairs: Sequence[tuple[int, int]],
+    intervals: Sequence[tuple[float, float]],
+    bank: BlurBank,
+    params: GeometricParams,
+    noise_sigma: float,
+    *,
+    device: str | None = None,
+    threads: int | None = None,
+) -> StackSearch:
+    """:func:`kernels.geometric.reference.search_stack` with Taichi."""
+    frames = np.asarray(frames, dtype=np.float32)
+    n_pairs = len(pairs)
+    _, height, width = frames.shape
+    if n_pairs == 0:
+        empty = np.empty((0, height, width), np.float32)
+        return StackSearch(empty, empty.copy(), empty.copy())
+    plan = plan_stack(pairs, intervals, bank, params, noise_sigma)
+    ti = init_taichi(_arch(device), threads)
+    k = _kernels(ti)
+    wr, pad = plan.window_radius, plan.pad
+
+    planes = FramePlanes.of(plan)
+    order, plane_of, n_planes = planes.order, planes.plane_of, planes.n_planes
+    z_frame, z_level = planes.z_frame, planes.z_level
+
+    out_blocks = -(-width // BLOCK)
+    lev_blocks = -(-(out_blocks * BLOCK + 2 * wr) // BLOCK)
+    lev_cols = lev_blocks * BLOCK
+    vert_blocks = -(-(lev_cols + 2 * plan.r_max) // BLOCK)
+    src_cols = vert_blocks * BLOCK
+    nz = plan.max_sides
+    # bank planes (f32), int64 window sums (vsp, vsr) and f32 moments (mp, mr) per row
+    per_row = 4 * n_planes * (lev_cols + src_cols) + nz * lev_cols * (2 * 8 + 2 * 4)
+    rows = max(1, min(height, STRIP_ROWS if _arch(device) == "cpu" else height,
+                      STRIP_BUDGET // per_row - 2 * wr))
+    lev_rows = rows + 2 * wr
+    src_rows = lev_rows + 2 * plan.r_max
+
+    taps = np.concatenate([bank.kernels[i] for i in range(plan.bank_levels)]).astype(np.float32)
+    offsets = np.cumsum([0] + [len(bank.kernels[i]) for i in range(plan.bank_levels)])[:-1]
+    var = np.append(bank.variances[: plan.bank_levels], np.inf).astype(np.float32)
+    inv_dt = np.append(1.0 / np.diff(bank.variances[: plan.bank_levels]), [0.0, 0.0])
+    gaps = np.diff(np.sqrt(bank.variances[: plan.bank_levels]))
+    cells = max(1024, math.ceil(2 * math.sqrt(bank.variances[plan.bank_levels - 1]) / gaps.min()))
+    ktable, inv_cell = level_table(bank, plan.bank_levels, cells)
+
+    def nd(a: np.ndarray) -> Any:
+        arr = ti.ndarray(ti.i32 if a.dtype == np.int32 else ti.f32, a.shape)
+        arr.from_numpy(np.ascontiguousarray(a))
+        return arr
+
+    with taichi_lock():
+        taps_n, off_n = nd(taps), nd(offsets.astype(np.int32))
+        rad_n = nd(np.array(bank.radii[: plan.bank_levels], np.int32))
+        zf_n, zl_n = nd(np.array(z_frame, np.int32)), nd(np.array(z_level, np.int32))
+        var_n, idt_n, kt_n = nd(var), nd(inv_dt.astype(np.float32)), nd(ktable)
+        src_n = ti.ndarray(ti.f32, (len(order), src_rows, src_cols))
+        vert_n = ti.ndarray(ti.f32, (n_planes, lev_rows, src_cols))
+        lev_n = ti.ndarray(ti.f32, (n_planes, lev_rows, lev_cols))
+        vsp_n = ti.ndarray(ti.i64, (nz, rows, lev_cols))
+        vsr_n = ti.ndarray(ti.i64, (nz, rows, lev_cols))
+        mp_n = ti.ndarray(ti.f32, (nz, rows, width))
+        mr_n = ti.ndarray(ti.f32, (nz, rows, width))
+        outs = [ti.ndarray(ti.f32, (n_pairs, height, width)) for _ in range(3)]
+        qscale = quantum_scale(wr, frames)
+        host_src = np.empty((len(order), src_rows, src_cols), np.float32)
+        for y0 in range(0, height, rows):
+            out_rows = min(height, y0 + rows) - y0
+            src_r, src_c = padded_rows_cols(y0, y0 + src_rows - 2 * pad, pad, height, width,
+                                            src_cols - 2 * pad)
+            for s, f in enumerate(order):
+                host_src[s] = frames[f][np.ix_(src_r, src_c)]
+            src_n.from_numpy(host_src)
+            k["vertical_blur"](src_n, vert_n, zf_n, zl_n, taps_n, off_n, rad_n, n_planes,
+                               lev_rows, vert_blocks, plan.r_max)
+            k["horizontal_blur"](vert_n, lev_n, zl_n, taps_n, off_n, rad_n, n_planes,
+                                 lev_rows, lev_blocks, pad - wr)
+            for index, p in enumerate(plan.pairs):
+                k["vertical_sums"](lev_n, vsp_n, vsr_n, plane_of[p.i], plane_of[p.j], p.n_neg,
+                                   plane_of[p.j], plane_of[p.i], p.n_pos, out_rows, lev_blocks,
+                                   wr, qscale)
+                k["horizontal_sums"](vsp_n, vsr_n, mp_n, mr_n, p.n_neg + p.n_pos, out_rows,
+                                     width, wr, qscale)
+                k["search"](mp_n, mr_n, var_n, idt_n, kt_n, len(ktable), inv_cell, p.n_neg,
+                            p.n_pos, p.alpha, p.beta, plan.points, p.search_levels,
+                            plan.noise_floor, plan.noise_var, min(p.inv_span2, 3e38),
+                            float(plan.area), out_rows, width, *outs, index, y0)
+        result = StackSearch(*(arr.to_numpy() for arr in outs))
+    return select_stack_windows(result, noise_sigma, params)
+
+
+def describe(device: str | None = None, threads: int | None = None) -> dict[str, Any]:
+    """Backend, device and versions (raises :class:`BackendUnavailable` when it cannot start)."""
+    arch = _arch(device)
+    ti = init_taichi(arch, threads)
+    info = taichi_info()
+    return {
+        "backend": "taichi",
+        "device": arch if arch != "cpu" else _cpu_name(),
+        "arch": arch,
+        "threads": info.get("threads"),
+        "versions": {"taichi": ".".join(str(v) for v in ti.__version__)},
+    }
+
+
+def devices() -> list[dict[str, Any]]:
+    """The Taichi archs of this build and whether this machine can run them.
+
+    Checked without starting Taichi (a process runs one arch): the build's support, and for
+    GPUs whether the driver library loads.
+    """
+    import ctypes
+    import os
+
+    os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
+    try:
+        import taichi as ti
+    except ImportError as e:
+        raise BackendUnavailable(f"taichi is not installed ({e}); pip install taichi") from e
+
+    core = ti._lib.core
+    out = [{"select": "cpu", "available": True, "name": _cpu_name()}]
+    for arch, libs in (("cuda", ("libcuda.so.1", "libcuda.so")), ("vulkan", ("libvulkan.so.1",))):
+        reason = None
+        for lib in libs:
+            try:
+                ctypes.CDLL(lib)
+                break
+            except OSError:
+                continue
+        else:
+            reason = f"no {arch} driver ({' or '.join(libs)} not found)"
+        if reason is None and not getattr(core, f"with_{arch}")():
+            reason = f"this taichi build cannot use {arch}"
+        entry: dict[str, Any] = {"select": arch, "available": reason is None}
+        if reason:
+            entry["reason"] = reason
+        out.append(entry)
+    return out
+
+
+def _cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or "cpu"

@@ -1,0 +1,69 @@
+"""``dfd depth STORE``: depth and confidence by one of the methods (CONTRACT §3)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from pipeline.cli.options import backend_name, parse_set
+
+
+@click.command()
+@click.argument("store", type=click.Path(path_type=Path))
+@click.option("--method", default=None,
+              help="geometric | dff | mrf (default: geometric if calibrated, else dff).")
+@click.option("--k", "k", type=int, default=None, help="K-pair step (default round(0.35 N)).")
+@click.option("--backend", default=None, help="numpy | taichi | opencl (or DFD_BACKEND).")
+@click.option("--config", "config_file", default=None, help="Pipeline preset or TOML file.")
+@click.option("--depth-range", nargs=2, type=float, default=None,
+              help="Working range MIN MAX (overrides the manifest).")
+@click.option("--blur-slope", type=float, default=None,
+              help="Stage sweeps: px of blur per z-unit.")
+@click.option("--threads", type=int, default=None, help="CPU threads per kernel call.")
+@click.option("--device", default=None,
+              help="Backend device: taichi cpu|cuda|vulkan; opencl cpu|gpu|P:D|name.")
+@click.option("--scheduler", default=None, help="sync | threads | processes | distributed.")
+@click.option("--workers", type=int, default=None, help="Workers of the scheduler.")
+@click.option("--local-cluster", type=int, default=None,
+              help="Run on a distributed LocalCluster of N worker processes.")
+@click.option("--address", default=None, help="Connect to a Dask scheduler (tcp://HOST:PORT).")
+@click.option("--scheduler-file", default=None, help="Connect via a Dask scheduler file.")
+@click.option("--resume", is_flag=True, help="Finish an interrupted run.")
+@click.option("--mrf-optimizer", type=click.Choice(["icm", "sa"]), default=None,
+              help="MRF: icm (fast) or sa (simulated annealing).")
+@click.option("--lambda", "smoothness", type=float, default=None,
+              help="MRF: prior weight λ (nats per px² of Δσ difference).")
+@click.option("--levels", type=int, default=None, help="MRF: number of Δσ labels.")
+@click.option("--iterations", type=int, default=None,
+              help="MRF: sweeps per pyramid level (ICM at most; SA annealing).")
+@click.option("--set", "settings", multiple=True, metavar="SECTION.KEY=VALUE",
+              help="Override any config value, e.g. geometric.window_radius=4.")
+@click.option("-q", "--quiet", is_flag=True)
+def depth(store: Path, method: str | None, k: int | None, backend: str | None,
+          config_file: str | None, depth_range: tuple[float, float] | None,
+          blur_slope: float | None, threads: int | None, device: str | None,
+          scheduler: str | None, workers: int | None, local_cluster: int | None,
+          address: str | None, scheduler_file: str | None, resume: bool,
+          mrf_optimizer: str | None, smoothness: float | None, levels: int | None,
+          iterations: int | None,
+          settings: tuple[str, ...], quiet: bool) -> None:
+    """Compute depth and confidence for a store."""
+    from pipeline.config import load_pipeline_config, merge
+    from pipeline.stages.depth import run_depth
+
+    config = load_pipeline_config(config_file, parse_set(settings))
+    config = merge(config, {
+        "depth": {"method": method, "k": k,
+                  "depth_range": list(depth_range) if depth_range else None,
+                  "blur_slope": blur_slope, "threads": threads, "device": device},
+        "schedule": {"scheduler": scheduler, "workers": workers,
+                     "local_cluster": local_cluster, "address": address,
+                     "scheduler_file": scheduler_file},
+        "mrf": {"optimizer": mrf_optimizer, "lambda": smoothness, "levels": levels,
+                "iterations": iterations}})
+    config["depth"]["backend"] = backend_name(backend, config)
+    summary = run_depth(store, config, resume=resume, quiet=quiet)
+    if not quiet:
+        click.echo(f"depth: {summary['method']} on {summary['tiles']} tiles in "
+                   f"{summary['seconds']:.2f} s → {store}", err=True)

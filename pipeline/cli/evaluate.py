@@ -1,0 +1,33 @@
+"""``dfd eval STORE --gt FILE``: RMS (Eq. 39), MAE and valid fraction as JSON."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+
+@click.command(name="eval")
+@click.argument("store", type=click.Path(path_type=Path))
+@click.option("--gt", type=click.Path(path_type=Path), required=True,
+              help="Ground-truth depth (.npy).")
+@click.option("--array", "name", default="depth", show_default=True)
+@click.option("--plot", type=click.Path(path_type=Path), default=None,
+              help="Write the Fig. 7 column plot to this PNG.")
+def evaluate(store: Path, gt: Path, name: str, plot: Path | None) -> None:
+    """Print RMS (Eq. 39), MAE and valid fraction as JSON."""
+    import numpy as np
+
+    from pipeline.stages.evaluate import depth_metrics, load_ground_truth, plot_column_profile
+    from pipeline.store.layout import dfd_attrs, open_store, require_array
+
+    group = open_store(store)
+    arr = require_array(group, name)
+    estimate = np.asarray(arr[...], dtype=np.float64)
+    truth = load_ground_truth(gt, estimate.shape, arr.attrs.get("dfd", {}).get("crop"))
+    metrics = depth_metrics(estimate, truth)
+    metrics["unit"] = dfd_attrs(group).get("depth_unit")
+    if plot is not None:
+        plot_column_profile(estimate, truth, metrics["unit"], plot)
+    click.echo(json.dumps(metrics))

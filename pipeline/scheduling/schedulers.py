@@ -1,0 +1,180 @@
+"""Running a stage's tile tasks on Dask: local schedulers or a distributed cluster.
+
+- ``sync``: one tile after another in this process (debugging, small stacks).
+- ``threads`` / ``processes``: Dask's local schedulers with ``workers`` workers.
+- ``distributed``: a ``distributed.Client`` on a fresh ``LocalCluster`` (``local_cluster`` worker
+  processes), an existing scheduler (``address``) or one named in a ``scheduler_file``. Tasks are
+  retried when a worker dies, and kernel set-up runs once per worker process (a worker plugin).
+
+Tile tasks are idempotent (a tile is recomputed and rewritten whole), so retries are safe.
+Kernel threads default to the cores left per worker thread, so workers × threads ≤ cores.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import dask
+from dask.callbacks import Callback
+
+from pipeline.errors import InputError
+from pipeline.progress import Progress
+
+SCHEDULERS = ("sync", "threads", "processes", "distributed")
+
+# Writes are aligned to chunks by construction (pipeline.store.layout checks it); should anything still
+# hand Dask irregular chunks to write, fail instead of silently rechunking.
+warnings.filterwarnings("error", message="The array uses irregular chunk sizes",
+                        category=UserWarning)
+
+
+def available_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+@dataclass(frozen=True)
+class Scheduling:
+    scheduler: str = "sync"
+    workers: int = 1
+    local_cluster: int | None = None
+    address: str | None = None
+    scheduler_file: str | None = None
+    retries: int = 3
+
+    @classmethod
+    def from_config(cls, cfg: dict[str, Any]) -> Scheduling:
+        scheduler = cfg.get("scheduler") or "sync"
+        if cfg.get("local_cluster") or cfg.get("address") or cfg.get("scheduler_file"):
+            scheduler = "distributed"
+        if scheduler not in SCHEDULERS:
+            raise InputError("--scheduler", f"must be one of {', '.join(SCHEDULERS)}, "
+                                            f"got {scheduler!r}")
+        workers = int(cfg.get("local_cluster") or cfg.get("workers") or 1)
+        if workers < 1:
+            raise InputError("--workers", f"must be >= 1, got {workers}")
+        given = [k for k in ("local_cluster", "address", "scheduler_file") if cfg.get(k)]
+        if len(given) > 1:
+            raise InputError("--" + given[1].replace("_", "-"),
+                             f"conflicts with --{given[0].replace('_', '-')}")
+        return cls(scheduler, workers, cfg.get("local_cluster"), cfg.get("address"),
+                   cfg.get("scheduler_file"), int(cfg.get("retries", 3)))
+
+    def kernel_threads(self, requested: int | None, serialised: bool = False) -> int:
+        """Threads per kernel call: ``requested``, or the cores each concurrent call can have.
+
+        Threads of one process whose kernel calls take turns (``serialised`` backends) share
+        all cores. On a remote cluster this machine's cores say nothing about the workers', so
+        kernels run single-threaded there unless ``requested``: give workers one thread per core.
+        """
+        if requested:
+            return int(requested)
+        if self.scheduler == "distributed" and not self.local_cluster:
+            return 1
+        concurrent = self.workers
+        if self.scheduler == "sync" or (self.scheduler == "threads" and serialised):
+            concurrent = 1
+        return max(1, available_cores() // concurrent)
+
+
+class _TaskProgress(Callback):
+    """Advance a :class:`Progress` each time a tile task finishes (local schedulers)."""
+
+    def __init__(self, progress: Progress, keys: set[Any]) -> None:
+        super().__init__()
+        self.progress, self.keys = progress, keys
+
+    def _posttask(self, key: Any, result: Any, dsk: Any, state: Any, worker_id: Any) -> None:
+        if key in self.keys:
+            self.progress.advance()
+
+
+def run_tasks(
+    task: Callable[[Any], Any],
+    items: Sequence[Any],
+    scheduling: Scheduling,
+    progress: Progress,
+    setup: Callable[[], Any] | None = None,
+) -> list[Any]:
+    """``[task(item) for item in items]`` on the chosen scheduler.
+
+    ``setup`` is called once in every worker process before its first task (kernel start-up).
+    """
+    if not items:
+        return []
+    if scheduling.scheduler == "sync":
+        if setup:
+            setup()
+        results = []
+        for item in items:
+            results.append(task(item))
+            progress.advance()
+        return results
+    if scheduling.scheduler == "distributed":
+        return _run_distributed(task, items, scheduling, progress, setup)
+    wrapped = _WithSetup(task, setup)
+    delayed = [dask.delayed(wrapped, pure=False)(item) for item in items]
+    with _TaskProgress(progress, {d.key for d in delayed}):
+        return list(dask.compute(*delayed, scheduler=scheduling.scheduler,
+                                 num_workers=scheduling.workers))
+
+
+@dataclass(frozen=True)
+class _WithSetup:
+    """A task that runs ``setup`` once per process first (set-up functions are cached)."""
+
+    task: Callable[[Any], Any]
+    setup: Callable[[], Any] | None
+
+    def __call__(self, item: Any) -> Any:
+        if self.setup is not None:
+            self.setup()
+        return self.task(item)
+
+
+def _run_distributed(task: Callable[[Any], Any], items: Sequence[Any], scheduling: Scheduling,
+                     progress: Progress, setup: Callable[[], Any] | None) -> list[Any]:
+    import logging
+
+    from distributed import Client, LocalCluster, as_completed
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    class KernelSetup(WorkerPlugin):
+        name = "dfd-kernel-setup"
+
+        def setup(self, worker: Any) -> None:
+            if setup is not None:
+                setup()
+
+    cluster = None
+    try:
+        if scheduling.address:
+            client = Client(scheduling.address, timeout=30)
+        elif scheduling.scheduler_file:
+            client = Client(scheduler_file=scheduling.scheduler_file, timeout=30)
+        else:
+            cluster = LocalCluster(n_workers=scheduling.workers, threads_per_worker=1,
+                                   processes=True, dashboard_address="127.0.0.1:0",
+                                   silence_logs=logging.ERROR)
+            client = Client(cluster)
+    except OSError as e:
+        raise InputError("--address", f"cannot reach the Dask scheduler ({e})") from None
+    try:
+        progress.note(f"Dask dashboard: {client.dashboard_link}")
+        client.register_plugin(KernelSetup())
+        futures = client.map(task, list(items), pure=False, retries=scheduling.retries)
+        results = {}
+        for future in as_completed(futures):
+            results[future.key] = future.result()
+            progress.advance()
+        return [results[f.key] for f in futures]
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()

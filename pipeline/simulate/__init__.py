@@ -1,0 +1,1 @@
+"""``dfd simulate``: rendered acquisition dumps with their ground truth."""

@@ -1,0 +1,128 @@
+"""``dfd aif STORE [--method sr|pick|argmax]``: the all-in-focus image of a stack.
+
+Reads ``registered`` (and ``registered_color``) when ``dfd register`` ran, else ``frames`` (and
+``color``), like ``dfd depth``. Writes ``aif`` ``(H, W)``, or ``(H, W, 3)`` for colour stacks,
+in the frames' dtype; ``pick`` and ``argmax`` also write ``aif_index`` ``(H, W)`` float32, the
+frame each pixel came from. Methods (:mod:`kernels.aif`):
+
+- ``sr`` (default): DWT with sparse-representation max-activity fusion of the detail bands and
+  block sharpness for the low band (seed 004);
+- ``pick``: each pixel from the frame at its depth-from-focus index, blended at seams;
+- ``argmax``: the plain per-pixel pick of the frame with the largest Laplacian energy.
+
+The output goes through ``_staging/aif`` and is moved into place when complete. The stage
+works on the whole stack in memory (float32 luminance, colour, and their wavelet
+coefficients), not tile by tile.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from dataclasses import asdict
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kernels.aif import AifParams, fuse_argmax, fuse_pick, fuse_sparse
+from kernels.focus import FocusParams, depth_from_focus
+from kernels.noise import stack_noise_sigma
+from pipeline import __version__
+from pipeline.errors import InputError
+from pipeline.methods.base import intensity_scale
+from pipeline.methods.dff import focus_positions
+from pipeline.progress import Progress
+from pipeline.stages.depth import input_array, input_provenance
+from pipeline.store.layout import OutputSpec, StagedOutputs, dfd_attrs, open_store, update_dfd_attrs
+
+METHODS = ("sr", "pick", "argmax")
+
+
+def _params(config: dict[str, Any]) -> tuple[AifParams, float]:
+    cfg = dict(config.get("aif", {}))
+    blend = float(cfg.pop("blend_sigma", 1.5))
+    try:
+        return AifParams(**{k: v for k, v in cfg.items()
+                            if k in AifParams.__dataclass_fields__}), blend
+    except (TypeError, ValueError) as e:
+        raise InputError("aif", str(e)) from None
+
+
+def focus_index(lum: np.ndarray, manifest: dict[str, Any], config: dict[str, Any]
+                ) -> np.ndarray:
+    """The depth-from-focus frame index of every pixel (also where its confidence is low)."""
+    dff = {k: v for k, v in config.get("dff", {}).items()
+           if k in FocusParams.__dataclass_fields__}
+    peak = depth_from_focus(lum, focus_positions(manifest), FocusParams(**dff),
+                            stack_noise_sigma(lum))
+    return peak.index.astype(np.float32)
+
+
+def run_aif(store: str | Path, config: dict[str, Any], method: str = "sr",
+            quiet: bool = False) -> dict[str, Any]:
+    """Fuse the stack of ``store`` into ``aif`` by ``method``."""
+    if method not in METHODS:
+        raise InputError("--method", f"unknown all-in-focus method {method!r} "
+                                     f"(known: {', '.join(METHODS)})")
+    store = Path(store)
+    group = open_store(store)
+    meta = dfd_attrs(group)
+    params, blend = _params(config)
+    source = input_array(group, config.get("aif", {}).get("input",
+                                                         config["depth"].get("input", "auto")))
+    color_name = {"registered": "registered_color", "frames": "color"}[source]
+    frames = group[source]
+    progress = Progress("aif", 2, "steps", quiet)
+    start = time.perf_counter()
+    raw = np.asarray(frames[...])
+    scale = np.float32(intensity_scale(raw.dtype))
+    lum = raw.astype(np.float32) * scale
+    color = (np.asarray(group[color_name][...]).astype(np.float32) * scale
+             if color_name in group else None)
+    index = None
+    threads = config["depth"].get("threads")
+    if method == "sr":
+        fused = fuse_sparse(lum, params, color, threads)
+    elif method == "pick":
+        index = focus_index(lum, meta["manifest"], config)
+        fused = fuse_pick(lum, index, blend, color)
+    else:
+        fused, picked = fuse_argmax(lum, color)
+        index = picked.astype(np.float32)
+    progress.advance()
+
+    dtype = raw.dtype
+    if dtype.kind in "ui":
+        info = np.iinfo(dtype)
+        out = np.clip(np.rint(fused / scale), info.min, info.max).astype(dtype)
+    else:
+        out = fused.astype(dtype)
+    n, h, w = frames.shape
+    chunk = int(frames.chunks[-1])
+    outputs = [OutputSpec("aif", out.shape, str(dtype), 0,
+                          (chunk, chunk) + out.shape[2:], ("y", "x") + (("c",) * (out.ndim - 2)))]
+    if index is not None:
+        outputs.append(OutputSpec("aif_index", (h, w), "float32", float("nan")))
+    staged = StagedOutputs(store, "aif", outputs, chunk, {"stage": "aif"}, resume=False)
+    staged.write("aif", (Ellipsis,), out)
+    if index is not None:
+        staged.write("aif_index", (Ellipsis,), index)
+    staged.mark_done((0, 0))
+    provenance = {
+        "stage": "aif", "method": method, "version": __version__,
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        "parameters": ({**asdict(params)} if method == "sr" else
+                       {"blend_sigma": blend} if method == "pick" else {"radius": 2}),
+        **input_provenance(group, source),
+    }
+    group = staged.finalize(1, provenance)
+    if index is None and "aif_index" in group:  # a stale index from an earlier method
+        shutil.rmtree(store / "aif_index")
+        arrays = dict(dfd_attrs(group).get("arrays", {}))
+        arrays.pop("aif_index", None)
+        update_dfd_attrs(group, arrays=arrays)
+    progress.advance()
+    return {"store": str(store), "method": method, "shape": list(out.shape),
+            "seconds": time.perf_counter() - start, "input": source}

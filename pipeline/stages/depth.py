@@ -1,0 +1,156 @@
+"""``dfd depth``: run a depth method tile by tile and write ``depth`` and ``confidence``.
+
+The method defaults to ``geometric`` for calibrated sweeps and ``dff`` for uncalibrated ones
+(:func:`pipeline.methods.default_method`). The input is ``registered`` when the store has it
+(``dfd register`` ran) and ``frames`` otherwise; ``depth.input`` in the config forces one.
+Outputs then live in the registered grid, and their provenance records the input and its crop
+(``crop``: ``[y0, x0]`` of the registered grid in the reference frame), so ``dfd eval`` can
+crop a full-frame ground truth to match.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+
+from kernels import get_backend
+from pipeline import __version__
+from pipeline.errors import InputError
+from pipeline.methods import MethodPlan, get_method, resolve_method_name
+from pipeline.methods.base import StackContext
+from pipeline.progress import Progress
+from pipeline.scheduling.schedulers import Scheduling, run_tasks
+from pipeline.scheduling.tiles import TileGrid
+from pipeline.store.layout import STAGING, StagedOutputs, dfd_attrs, open_store
+
+INPUTS = ("auto", "frames", "registered")
+
+
+@cache
+def _frames(store: str, name: str = "frames") -> zarr.Array:
+    """The store's input array, opened once per worker process."""
+    return zarr.open_group(store, mode="r", zarr_format=3)[name]
+
+
+def input_array(group: zarr.Group, choice: str = "auto") -> str:
+    """``registered`` when present (or asked for), else ``frames``."""
+    if choice not in INPUTS:
+        raise InputError("depth.input", f"must be one of {', '.join(INPUTS)}, got {choice!r}")
+    if choice == "registered" and "registered" not in group:
+        raise InputError("registered", "no such array in the store; run `dfd register` first")
+    if choice == "auto":
+        return "registered" if "registered" in group else "frames"
+    return choice
+
+
+def input_provenance(group: zarr.Group, name: str) -> dict[str, Any]:
+    """What later stages need to know about the grid an output lives in."""
+    if name != "registered":
+        return {"input": name, "crop": [0, 0]}
+    attrs = dict(group[name].attrs.get("dfd", {}))
+    return {"input": name, "crop": list(attrs.get("crop", [0, 0])),
+            "reference_frame": attrs.get("reference_frame")}
+
+
+@dataclass(frozen=True)
+class BackendSetup:
+    """Start a backend in a worker process before its first tile (cached thereafter)."""
+
+    backend: str
+    threads: int | None
+    device: str | None = None
+
+    def __call__(self) -> None:
+        get_backend(self.backend, self.threads, self.device).describe()
+
+
+@dataclass(frozen=True)
+class TileJob:
+    """Read one tile plus halo, compute it, write it and its completion record."""
+
+    store: str
+    source: str
+    grid: TileGrid
+    plan: MethodPlan
+    staged: StagedOutputs
+
+    def __call__(self, index: tuple[int, int]) -> tuple[int, int]:
+        tile = self.grid.tile_at(*index)
+        block = np.asarray(_frames(self.store, self.source)[(slice(None),) + tile.block])
+        extra = {"origin": (tile.block[0].start, tile.block[1].start)} \
+            if self.plan.wants_origin else {}
+        self.staged.write_tile(index, tile.region, self.plan.compute(block, tile.inner, **extra))
+        return index
+
+
+def run_depth(
+    store: str | Path,
+    config: dict[str, Any],
+    resume: bool = False,
+    quiet: bool = False,
+) -> dict[str, Any]:
+    """Compute ``depth`` and ``confidence`` (and the method's intermediates) for a store."""
+    store = Path(store)
+    group = open_store(store)
+    meta = dfd_attrs(group)
+    scheduling = Scheduling.from_config(config.get("schedule", {}))
+    depth_cfg = dict(config["depth"])
+    backend = get_backend(depth_cfg.get("backend", "auto"), None, depth_cfg.get("device"))
+    depth_cfg["backend"] = backend.name  # "auto" resolved: stores record what ran
+    depth_cfg["threads"] = scheduling.kernel_threads(depth_cfg.get("threads"), backend.serialised)
+    config = {**config, "depth": depth_cfg}
+    source = input_array(group, depth_cfg.get("input", "auto"))
+    frames = group[source]
+    method = get_method(resolve_method_name(depth_cfg.get("method"), meta["manifest"],
+                                            depth_cfg.get("blur_slope")))
+    plan = method.plan(StackContext(frames, meta["manifest"], meta["depth_unit"]), config)
+    grid_info = input_provenance(group, source)
+
+    _, h, w = frames.shape
+    chunk = int(frames.chunks[-1])
+    grid = TileGrid(h, w, plan.tile or chunk, plan.halo)
+    run_info = {"method": method.name, "parameters": plan.parameters,
+                "backend": depth_cfg["backend"], "shape": [h, w], "tile": plan.tile or chunk,
+                **grid_info}
+    progress = Progress("depth", 0, quiet=quiet)
+    if not resume and (store / STAGING / "depth").exists():
+        progress.note("discarding an unfinished run (pass --resume to finish it instead)")
+    staged = StagedOutputs(store, "depth", plan.outputs, chunk, _jsonable(run_info), resume)
+    done = staged.done_tiles()
+    todo = [t.index for t in grid if t.index not in done]
+    progress.total = len(todo)
+    if done:
+        progress.note(f"resuming: {len(done)} of {len(grid)} tiles already done")
+    start = time.perf_counter()
+    run_tasks(TileJob(str(store), source, grid, plan, staged), todo, scheduling, progress,
+              setup=BackendSetup(depth_cfg["backend"], depth_cfg["threads"],
+                                 depth_cfg.get("device")))
+    elapsed = time.perf_counter() - start
+    provenance = {
+        "method": method.name, "backend": depth_cfg["backend"], "version": __version__,
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        "depth_unit": plan.depth_unit, "parameters": _jsonable(plan.parameters),
+        **_jsonable(grid_info),
+    }
+    staged.finalize(len(grid), provenance)
+    return {"store": str(store), "method": method.name, "backend": depth_cfg["backend"],
+            "tiles": len(grid),
+            "computed_tiles": len(todo), "seconds": elapsed, "depth_unit": plan.depth_unit}
+
+
+def _jsonable(x: Any) -> Any:
+    """Plain JSON types (tuples become lists, NumPy scalars numbers)."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    return x

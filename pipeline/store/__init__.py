@@ -1,0 +1,1 @@
+"""Acquisition dumps in, zarr stores out: dump reading, the manifest, ingest, the store layout."""
