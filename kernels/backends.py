@@ -1,7 +1,7 @@
 """The backend registry: one place that turns a name into a backend.
 
 A backend is a name (``numpy``, ``taichi``, ``opencl``), optionally a device and a CPU thread
-cap. Each operation (``search_stack``, …) is a function in one module per backend, listed in
+cap. Each operation (``search_stack``, ``depth_stack``, …) is a function in one module per backend, listed in
 ``OPERATIONS``; modules are imported lazily, so a missing package only matters when its backend
 is asked for, and the error then says what to install. Every backend's operation takes the same
 arguments as the NumPy reference and must return the same answer within the tolerances the
@@ -29,6 +29,12 @@ OPERATIONS: dict[str, dict[str, str]] = {
         "numpy": "kernels.geometric.reference:search_stack",
         "taichi": "kernels.geometric.taichi:search_stack",
         "opencl": "kernels.geometric.opencl:search_stack",
+    },
+    # the geometric method of a stack in one call: search, window selection, Eq. 29, fusion
+    "depth_stack": {
+        "numpy": "kernels.geometric.reference:depth_stack",
+        "taichi": "kernels.geometric.taichi:depth_stack",
+        "opencl": "kernels.geometric.opencl:depth_stack",
     },
     "mrf_solve": {
         "numpy": "kernels.mrf.reference:solve",

@@ -120,6 +120,45 @@ def _interval_from_blur_difference(lo: float, hi: float) -> tuple[float, float]:
 
 
 @dataclass(frozen=True)
+class PairDepthMap:
+    """Eq. 29 of one pair as plain coefficients, for kernels that know no optics.
+
+    With ``u = Δσ·|Δσ|``:
+
+    - ``thin_lens = False`` (stage sweeps): ``depth = c0 + c1·u``;
+    - ``thin_lens = True``: ``x = c1·u / (1 + √(1 + c1·u))`` (that is ``√(1 + c1·u) − 1``
+      without cancellation) and ``depth = 1 / (c0 − c2·x)``; NaN where ``1 + c1·u < 0`` or the
+      depth is not a positive finite number.
+
+    The thin-lens form is Eq. 28-29 rearranged: with ``C = v1 + v2``, ``c1 = C / (ρ²r0²(v1 −
+    v2))``, ``c2 = 1/C`` and ``c0 = 1/F − 2/C`` (the vergence at ``Δσ = 0``), so that
+    ``1/D = c0 − c2·x`` subtracts nothing of similar size: float32 keeps the depth to a few
+    ulp.
+    """
+
+    thin_lens: bool
+    c0: float
+    c1: float
+    c2: float = 0.0
+
+    def __call__(self, delta_sigma: ArrayLike) -> NDArray[np.float64]:
+        ds = np.asarray(delta_sigma, dtype=np.float64)
+        u = ds * np.abs(ds)
+        if not self.thin_lens:
+            return self.c0 + self.c1 * u
+        t = 1.0 + self.c1 * u
+        with np.errstate(invalid="ignore", divide="ignore"):
+            x = self.c1 * u / (1.0 + np.sqrt(t))
+            depth = 1.0 / (self.c0 - self.c2 * x)
+        bad = ~(t >= 0) | ~np.isfinite(depth) | ~(depth > 0)
+        return np.where(bad, np.nan, depth)
+
+    def as_row(self) -> tuple[float, float, float, float]:
+        """``(kind, c0, c1, c2)``, kind 1 for the thin lens: what the kernels read."""
+        return (1.0 if self.thin_lens else 0.0, self.c0, self.c1, self.c2)
+
+
+@dataclass(frozen=True)
 class ImageDistanceSweep:
     """Frames taken at image distances ``v_k`` through one thin lens."""
 
@@ -176,6 +215,15 @@ class ImageDistanceSweep:
             delta_sigma, self.image_distance_mm[i], self.image_distance_mm[j]
         )
 
+    def depth_map(self, i: int, j: int) -> PairDepthMap:
+        """:meth:`depth_from_delta_sigma` of pair ``(i, j)`` as coefficients (Eq. 29)."""
+        v1, v2 = self.image_distance_mm[i], self.image_distance_mm[j]
+        if v1 == v2:
+            raise OpticsError("frames.image_distance_mm", "a pair needs two different settings")
+        c = v1 + v2
+        return PairDepthMap(True, 1.0 / self.lens.focal_length_mm - 2.0 / c,
+                            c / (self.lens.blur_scale**2 * (v1 - v2)), 1.0 / c)
+
     def focus_depths(self) -> NDArray[np.float64]:
         """The object distance in focus in each frame."""
         return self.lens.in_focus_depth(self.image_distance_mm)
@@ -226,6 +274,13 @@ class StageSweep:
             raise OpticsError("frames.stage_z", "a pair needs two different stage positions")
         ds = np.asarray(delta_sigma, dtype=np.float64)
         return 0.5 * (zi + zj) - ds * np.abs(ds) / (2.0 * self.blur_slope**2 * (zi - zj))
+
+    def depth_map(self, i: int, j: int) -> PairDepthMap:
+        """:meth:`depth_from_delta_sigma` of pair ``(i, j)`` as coefficients (Eq. 29)."""
+        zi, zj = self.stage_z[i], self.stage_z[j]
+        if zi == zj:
+            raise OpticsError("frames.stage_z", "a pair needs two different stage positions")
+        return PairDepthMap(False, 0.5 * (zi + zj), -1.0 / (2.0 * self.blur_slope**2 * (zi - zj)))
 
     def focus_depths(self) -> NDArray[np.float64]:
         return np.asarray(self.stage_z, dtype=np.float64)

@@ -1,29 +1,45 @@
-// The geometric-constraint Δσ search (Ban et al. 2022, §2.2) on one strip of a stack.
+// The geometric-constraint Δσ search (Ban et al. 2022, §2.2) and the K-pair fusion (§3) on one
+// strip of a stack.
 //
-// Launched by kernels/geometric_opencl.py. kernels/geometric.py is the specification;
-// kernels/search_plan.py explains the strip layout and the moment form of Φ.
+// Launched by kernels/geometric/opencl.py. kernels/geometric/reference.py is the specification
+// of the search and its window selection, kernels/fusion.py of the fusion, kernels/optics.py of
+// Eq. 29; kernels/geometric/plan.py explains the strip layout and the moment form of Φ.
 //
 // Compile-time constants (-D):
 //   WR     window radius R of the data term (Eq. 25)
-//   NPTS   n, grid intervals per level of the multi-scale search (Eq. 38); NPTS1 = n + 1
+//   NPTS   n, grid intervals per level of the multi-scale search (Eq. 38)
 //   SLEV   levels of the multi-scale search (the same for every pixel of a pair)
 //   VW     floats per work-item in the vector kernels (16 on AVX-512 CPUs, 1 on GPUs)
 //   LS     output columns per work-group of pair_search (LS / VW work-items)
-//   QSCALE window sums are exact 64-bit integer sums of squares quantised to 1/QSCALE
-//          (search_plan.quantum_scale): the same value whatever row a sliding sum started
+//   BW     columns per block of the stored bank levels: VW on CPUs (a work-item's levels are
+//          one contiguous stream), LS on GPUs (a work-group's loads coalesce)
+//   QSCALE vertical window sums are exact 64-bit integer sums of squares quantised to
+//          1/QSCALE (plan.quantum_scale): the same value whatever row a sliding sum started
 //          at, so a tile computes exactly what the whole image computes
+//   RAW_T  the element type of the input frames (pad_strip)
+//   NP     pairs fused per pixel (fuse_pairs)
+//   SHIFT  1: shiftable windows (the selection of reference.select_windows); 0: centred only
+//   FUSE   1: fuse_pairs fuses the pairs into depth and confidence; 0: selection only
+//   KEEP   1: fuse_pairs also writes every pair's Δσ, residual, confidence (and depth)
 //
-// Written for PoCL on CPUs as much as for GPUs: every kernel is explicitly vectorised along x
-// (VW columns per work-item; PoCL does not vectorise work-item loops that contain loops),
+// Written for PoCL on CPUs as much as for GPUs: the hot kernels are explicitly vectorised along
+// x (VW columns per work-item; PoCL does not vectorise work-item loops that contain loops),
 // and hot code uses plain operators on vector types (PoCL's builtins such as vload16 or fma
 // are out-of-line calls here). Where lanes read different bank levels, GATHER spells out one
 // load per lane.
 //
 // Coordinates of a strip with OUT output rows starting at image row y0:
 //   src   padded input, per frame: row q is image row y0 - PAD + q, column s is image
-//         column s - PAD (half-sample symmetric extension), PAD = rmax + WR;
-//   lev   bank levels, per (frame, level): level row r is image row y0 - WR + r, level
-//         column c is image column c - WR.
+//         column s - PAD (half-sample symmetric extension), PAD = rmax + WR; made on the
+//         device from the raw frames by pad_strip;
+//   lev   bank levels: level row r is image row y0 - WR + r, level column c is image column
+//         c - WR. Stored per frame in column blocks of BW, row by row, every level of a row
+//         together: frame slot s, level k, row r, column c at
+//             slot_base[s] + ((c / BW * lev_rows + r) * slot_levels[s] + k) * BW + c % BW
+//         so that pair_search, which slides down the rows reading every level of two frames,
+//         reads a few contiguous streams instead of one stream per level.
+//   ring   the centred search results of each pair, by image row modulo RING rows, so that
+//         fuse_pairs can read the rows R above and below its own (shiftable windows).
 
 #define CAT_(a, b) a##b
 #define CAT(a, b) CAT_(a, b)
@@ -107,17 +123,18 @@ typedef long16 longv;
 
 // ---------------------------------------------------------------------------------------
 // Blur bank: L_k = G_k * I (separable, sampled Gaussians of kernels/scale_space.py) for
-// every (frame, level) z of the strip. A work-group computes ls·VW level columns of BR level
-// rows of one z: the vertical pass over its columns plus the horizontal halo goes to local
-// memory (the BR rows share the loads of their column, and give BR independent FMA chains),
-// then the horizontal pass.
+// every (frame, level) z of the strip. A work-group computes ls·VW level columns (a multiple
+// of BW) of BR level rows of one z: the vertical pass over its columns plus the horizontal
+// halo goes to local memory (the BR rows share the loads of their column, and give BR
+// independent FMA chains), then the horizontal pass; stored in the blocked layout above.
 #define BR 4
 __kernel void bank_levels(
     __global const float *src, const int src_rows, const int src_stride,
     const int pad,
     __global const int *z_frame, __global const int *z_level,
     __constant float *taps, __constant int *tap_offset, __constant int *tap_radius,
-    __global float *lev, const int lev_rows, const int lev_stride,
+    __global const int *slot_base, __global const int *slot_levels,
+    __global float *lev, const int lev_rows,
     __local float *vloc)
 {
     const int lid = get_local_id(0), ls = get_local_size(0);
@@ -161,11 +178,14 @@ __kernel void bank_levels(
         a2 += w * LLOAD(v + 2 * vrow + t);
         a3 += w * LLOAD(v + 3 * vrow + t);
     }
-    __global float *out = lev + ((size_t)z * lev_rows + r) * lev_stride + x0 + lid * VW;
+    const int c = x0 + lid * VW, slot = z_frame[z], nl = slot_levels[slot];
+    const size_t row_step = (size_t)nl * BW;
+    __global float *out = lev + slot_base[slot] + ((size_t)(c / BW) * lev_rows + r) * row_step
+                          + (size_t)k * BW + c % BW;
     GSTORE(out, a0);
-    GSTORE(out + lev_stride, a1);
-    GSTORE(out + 2 * lev_stride, a2);
-    GSTORE(out + 3 * lev_stride, a3);
+    GSTORE(out + row_step, a1);
+    GSTORE(out + 2 * row_step, a2);
+    GSTORE(out + 3 * row_step, a3);
 }
 
 // ---------------------------------------------------------------------------------------
@@ -246,73 +266,87 @@ inline float uniform_candidate(const float c, const int n_neg, const int n_pos,
 
 // ---------------------------------------------------------------------------------------
 // One pair on one strip: windowed moments, the multi-scale search, confidence.
-// A work-group (LS / VW work-items) owns LS output columns and a run of output rows. Per side-level z
-// (z < n_neg: levels of frame i against frame j, Eq. 23; then n_pos levels of frame j
-// against frame i, Eq. 22) it slides the vertical window sums of P and R down the rows in
-// local memory, forms the horizontal sums, and then runs the search for each column.
+// A work-group (LS / VW work-items) owns LS output columns and a run of output rows. Per
+// side-level z (z < n_neg: levels of frame i against frame j, Eq. 23; then n_pos levels of
+// frame j against frame i, Eq. 22) it slides the vertical window sums of P and R down the
+// rows (exact integers in local memory, kept as floats beside them), forms the horizontal
+// sums (floats, always added in the same order, so a sum does not depend on the tile), and
+// then runs the search for each column. Results go to the ring rows of their image rows.
 __kernel void pair_search(
-    __global const float *lev, const int lev_rows, const int lev_stride,
-    const int neg_src, const int neg_tgt, const int n_neg,
-    const int pos_src, const int pos_tgt, const int n_pos,
+    __global const float *lev, const int lev_rows,
+    const int neg_src, const int neg_src_nl, const int neg_tgt, const int neg_tgt_nl,
+    const int n_neg,
+    const int pos_src, const int pos_src_nl, const int pos_tgt, const int pos_tgt_nl,
+    const int n_pos,
     __constant float *var, __constant float *inv_dt,
     __constant int *ktable, const int ncell, const float inv_cell,
     const float alpha, const float beta,
     const float noise_floor, const float noise_var, const float inv_span2,
     const int out_rows, const int rows_per_group,
     __global float *out_delta, __global float *out_resid, __global float *out_conf,
-    const int out_offset, const int out_stride,
-    __local long *vsp, __local long *vsr, __local float *mp, __local float *mr)
+    const int y0, const int ring, const int out_offset, const int out_stride,
+    __local long *vsp, __local long *vsr, __local float *vfp, __local float *vfr,
+    __local float *mp, __local float *mr)
 {
     const int lid = get_local_id(0);
     const int x0 = get_group_id(0) * LS;
     const int r0 = get_group_id(1) * rows_per_group;
     const int r1 = r0 + rows_per_group < out_rows ? r0 + rows_per_group : out_rows;
     const int nvec = (LS + 2 * WR + VW - 1) / VW;    // vectors of window columns
-    const int vs = nvec * VW;                         // floats per z in vsp, vsr
-    const size_t plane = (size_t)lev_rows * lev_stride;
+    const int vs = nvec * VW;                         // numbers per z in vsp, vsr, vfp, vfr
     const float area = (2 * WR + 1) * (2 * WR + 1);
 
     for (int r = r0; r < r1; ++r) {
         // 1. vertical window sums over level rows r … r + 2 WR: start them, or slide by one
         for (int m = lid; m < nvec; m += LS / VW) {
-            const size_t col = (size_t)x0 + m * VW;
+            const int col = x0 + m * VW;
+            const size_t blk = (size_t)(col / BW) * lev_rows, cin = col % BW;
             for (int side = 0; side < 2; ++side) {
                 const int n = side ? n_pos : n_neg;
                 const int z0 = side ? n_neg : 0;
-                __global const float *L = lev + (size_t)(side ? pos_src : neg_src) * plane + col;
-                __global const float *T = lev + (size_t)(side ? pos_tgt : neg_tgt) * plane + col;
+                const size_t lstep = (size_t)(side ? pos_src_nl : neg_src_nl) * BW;
+                const size_t tstep = (size_t)(side ? pos_tgt_nl : neg_tgt_nl) * BW;
+                __global const float *L = lev + (side ? pos_src : neg_src) + blk * lstep + cin;
+                __global const float *T = lev + (side ? pos_tgt : neg_tgt) + blk * tstep + cin;
                 if (r == r0) {
                     for (int k = 0; k < n; ++k) {
                         longv sp = 0, sr = 0;
                         for (int q = r; q <= r + 2 * WR; ++q) {
-                            const size_t o = (size_t)k * plane + (size_t)q * lev_stride;
-                            const floatv e = GLOAD(L + o) - GLOAD(T + (size_t)q * lev_stride);
+                            __global const float *l = L + q * lstep + k * BW;
+                            const floatv e = GLOAD(l) - GLOAD(T + q * tstep);
                             sp += QSQ(e);
                             if (k + 1 < n) {
-                                const floatv d = GLOAD(L + o + plane) - GLOAD(L + o);
+                                const floatv d = GLOAD(l + BW) - GLOAD(l);
                                 sr += QSQ(d);
                             }
                         }
-                        ILSTORE(vsp + (z0 + k) * vs + m * VW, sp);
-                        ILSTORE(vsr + (z0 + k) * vs + m * VW, sr);
+                        const int at = (z0 + k) * vs + m * VW;
+                        ILSTORE(vsp + at, sp);
+                        ILSTORE(vsr + at, sr);
+                        LSTORE(vfp + at, TO_FLOAT(sp) * (1.0f / QSCALE));
+                        LSTORE(vfr + at, TO_FLOAT(sr) * (1.0f / QSCALE));
                     }
                 } else {
-                    const size_t qn = (size_t)(r + 2 * WR) * lev_stride;
-                    const size_t qo = (size_t)(r - 1) * lev_stride;
-                    const floatv tn = GLOAD(T + qn), to = GLOAD(T + qo);
-                    floatv ln = GLOAD(L + qn), lo_ = GLOAD(L + qo);
+                    __global const float *ln_ = L + (r + 2 * WR) * lstep;
+                    __global const float *lo_ = L + (r - 1) * lstep;
+                    const floatv tn = GLOAD(T + (r + 2 * WR) * tstep);
+                    const floatv to = GLOAD(T + (r - 1) * tstep);
+                    floatv ln = GLOAD(ln_), lo = GLOAD(lo_);
                     for (int k = 0; k < n; ++k) {
-                        __local long *p = vsp + (z0 + k) * vs + m * VW;
-                        const floatv en = ln - tn, eo = lo_ - to;
-                        ILSTORE(p, ILLOAD(p) + (QSQ(en) - QSQ(eo)));
+                        const int at = (z0 + k) * vs + m * VW;
+                        const floatv en = ln - tn, eo = lo - to;
+                        const longv sp = ILLOAD(vsp + at) + (QSQ(en) - QSQ(eo));
+                        ILSTORE(vsp + at, sp);
+                        LSTORE(vfp + at, TO_FLOAT(sp) * (1.0f / QSCALE));
                         if (k + 1 < n) {
-                            const floatv ln1 = GLOAD(L + (size_t)(k + 1) * plane + qn);
-                            const floatv lo1 = GLOAD(L + (size_t)(k + 1) * plane + qo);
-                            const floatv dn = ln1 - ln, d_o = lo1 - lo_;
-                            __local long *q = vsr + (z0 + k) * vs + m * VW;
-                            ILSTORE(q, ILLOAD(q) + (QSQ(dn) - QSQ(d_o)));
+                            const floatv ln1 = GLOAD(ln_ + (k + 1) * BW);
+                            const floatv lo1 = GLOAD(lo_ + (k + 1) * BW);
+                            const floatv dn = ln1 - ln, d_o = lo1 - lo;
+                            const longv sr = ILLOAD(vsr + at) + (QSQ(dn) - QSQ(d_o));
+                            ILSTORE(vsr + at, sr);
+                            LSTORE(vfr + at, TO_FLOAT(sr) * (1.0f / QSCALE));
                             ln = ln1;
-                            lo_ = lo1;
+                            lo = lo1;
                         }
                     }
                 }
@@ -324,15 +358,15 @@ __kernel void pair_search(
         {
             const int m = lid;
             for (int z = 0; z < n_neg + n_pos; ++z) {
-                __local const long *p = vsp + z * vs + m * VW;
-                __local const long *q = vsr + z * vs + m * VW;
-                longv sp = ILLOAD(p), sr = ILLOAD(q);
+                __local const float *p = vfp + z * vs + m * VW;
+                __local const float *q = vfr + z * vs + m * VW;
+                floatv sp = LLOAD(p), sr = LLOAD(q);
                 for (int i = 1; i <= 2 * WR; ++i) {
-                    sp += ILLOAD(p + i);
-                    sr += ILLOAD(q + i);
+                    sp += LLOAD(p + i);
+                    sr += LLOAD(q + i);
                 }
-                LSTORE(mp + z * LS + m * VW, TO_FLOAT(sp) * (1.0f / QSCALE));
-                LSTORE(mr + z * LS + m * VW, TO_FLOAT(sr) * (1.0f / QSCALE));
+                LSTORE(mp + z * LS + m * VW, sp);
+                LSTORE(mr + z * LS + m * VW, sr);
             }
 
             // 3. the search (§2.2.2) and the confidence of the same columns
@@ -449,11 +483,187 @@ __kernel void pair_search(
             const floatv resid = phi_min / area;
             const floatv var_u = SEL(resid > noise_var, resid, (floatv)noise_var)
                                  / SEL(slope > 1e-30f, slope, (floatv)1e-30f);
-            const size_t o = (size_t)out_offset + (size_t)r * out_stride + x0 + col;
+            const size_t o = (size_t)out_offset
+                             + (size_t)((y0 + r) % ring) * out_stride + x0 + col;
             GSTORE(out_delta + o, delta);
             GSTORE(out_resid + o, resid);
             GSTORE(out_conf + o, contrast / (1.0f + var_u * inv_span2));
         }
         barrier(CLK_LOCAL_MEM_FENCE);
     }
+}
+
+// ---------------------------------------------------------------------------------------
+// A strip's padded input from the raw frames: half-sample symmetric rows and columns (tables
+// of plan.reflect_index), times the intensity scale. rows[row0 + q] is the image row of
+// padded row q; slot s holds frame slot_frame[s].
+__kernel void pad_strip(
+    __global const RAW_T *raw, const int raw_h, const int raw_w,
+    __global const int *slot_frame, __global const int *rows, const int row0,
+    __global const int *cols, const float scale,
+    __global float *src, const int src_rows, const int src_cols)
+{
+    const int s = get_global_id(0), q = get_global_id(1), slot = get_global_id(2);
+    __global const RAW_T *frame = raw + (size_t)slot_frame[slot] * raw_h * raw_w;
+    src[((size_t)slot * src_rows + q) * src_cols + s] =
+        scale * (float)frame[(size_t)rows[row0 + q] * raw_w + cols[s]];
+}
+
+// ---------------------------------------------------------------------------------------
+// Window selection, Eq. 29 and K-pair fusion of VW pixels of one image row.
+//
+// Shiftable windows (reference.select_windows): where the centred window's mean squared
+// residual exceeds γσ_n² (switch_noise), a window centred R px up, down, left or right is
+// taken when its residual times 1 + margin (switch_factor) beats the best so far and its
+// confidence is at least half the centred one's; the chosen window's Δσ, residual and
+// confidence are those of the centred search at the shifted pixel, clamped to the image.
+//
+// Eq. 29 per pair (optics.PairDepthMap; u = Δσ|Δσ|): kind 0, depth = c0 + c1·u; kind 1,
+// x = c1·u / (1 + √(1 + c1·u)), depth = 1 / (c0 − c2·x), NaN where 1 + c1·u < 0 or the depth
+// is not positive and finite.
+//
+// Fusion (fusion.fuse_pair_depths): the vote histogram smoothed over three bins peaks at a
+// bin next to some vote, so only the bins of the votes and their neighbours are candidates;
+// their smoothed counts are summed vote by vote, and ties go to the lowest bin.
+inline floatv load_shifted(__global const float *row, const int x0, const int dx,
+                           const int width)
+{
+    const int xa = x0 + dx;
+    if (xa >= 0 && xa + VW <= width)
+        return GLOAD(row + xa);
+    intv xi = (intv)xa + IOTA;
+    xi = SEL(xi < 0, (intv)0, xi);
+    xi = SEL(xi > width - 1, (intv)(width - 1), xi);
+    return GATHER(row, xi);
+}
+
+inline void store_row(__global float *row, const int x0, const int width, const floatv v)
+{
+    if (x0 + VW <= width) {
+        GSTORE(row + x0, v);
+    } else {
+        float lanes[VW];
+        *(floatv *)lanes = v;
+        for (int l = 0; x0 + l < width; ++l)
+            row[x0 + l] = lanes[l];
+    }
+}
+
+__kernel void fuse_pairs(
+    __global const float *c_delta, __global const float *c_resid, __global const float *c_conf,
+    const int ring, const int ring_stride,
+    const int height, const int width, const int y_first,
+    const float switch_noise, const float switch_factor,
+    __constant float *depth_map,
+    const float lo_hi, const float lo_lo, const float inv_width, const int bins,
+    const float min_conf,
+    __global float *depth, __global float *conf,
+    __global float *p_delta, __global float *p_resid, __global float *p_conf,
+    __global float *p_depth)
+{
+    const int x0 = get_global_id(0) * VW, y = y_first + get_global_id(1);
+    if (x0 >= width)
+        return;
+    const size_t plane = (size_t)ring * ring_stride, image = (size_t)height * width;
+#if FUSE
+    floatv dv[NP], wv[NP], vv[NP];
+    intv iv[NP];
+#endif
+    for (int p = 0; p < NP; ++p) {
+        const size_t centre = p * plane + (size_t)(y % ring) * ring_stride;
+        floatv d = GLOAD(c_delta + centre + x0);
+        floatv res = GLOAD(c_resid + centre + x0);
+        floatv cf = GLOAD(c_conf + centre + x0);
+#if SHIFT
+        const intv failed = res > switch_noise;
+        const floatv half_conf = 0.5f * cf;
+        for (int o = 0; o < 4; ++o) {
+            const int dy = o < 2 ? 0 : (o == 2 ? -WR : WR);
+            const int dx = o < 2 ? (o == 0 ? -WR : WR) : 0;
+            int yy = y + dy;
+            yy = yy < 0 ? 0 : (yy > height - 1 ? height - 1 : yy);
+            const size_t row = p * plane + (size_t)(yy % ring) * ring_stride;
+            const floatv ro = load_shifted(c_resid + row, x0, dx, width);
+            const floatv co = load_shifted(c_conf + row, x0, dx, width);
+            const intv better = failed & (ro * switch_factor < res) & (co >= half_conf);
+            if (OR_LANES(better)) {
+                const floatv dd = load_shifted(c_delta + row, x0, dx, width);
+                d = SEL(better, dd, d);
+                res = SEL(better, ro, res);
+                cf = SEL(better, co, cf);
+            }
+        }
+#endif
+#if FUSE
+        const float kind = depth_map[4 * p], c0 = depth_map[4 * p + 1];
+        const float c1 = depth_map[4 * p + 2], c2 = depth_map[4 * p + 3];
+        const floatv u = d * SEL(d < 0.0f, -d, d);
+        floatv dep;
+        if (kind == 0.0f) {
+            dep = c0 + c1 * u;
+        } else {
+            const floatv t = 1.0f + c1 * u;
+            const floatv x = c1 * u / (1.0f + sqrt(t));
+            dep = 1.0f / (c0 - c2 * x);
+            const intv ok = (t >= 0.0f) & (dep > 0.0f) & (dep < INFINITY);
+            dep = SEL(ok, dep, (floatv)NAN);
+        }
+        const intv finite = dep == dep;
+        const floatv vote = SEL(finite, SEL(cf > 0.0f, SEL(cf < 0.999f, cf, (floatv)0.999f),
+                                            (floatv)0.0f), (floatv)0.0f);
+        const floatv rel = SEL(finite, (dep - lo_hi) - lo_lo, (floatv)0.0f);
+        floatv bin = rel * inv_width;
+        bin = SEL(bin > 0.0f, SEL(bin < (float)(bins - 1), bin, (floatv)(bins - 1)),
+                  (floatv)0.0f);
+        dv[p] = rel;
+        vv[p] = vote;
+        wv[p] = vote / (1.0f - vote);
+        iv[p] = TO_INT(bin);
+#endif
+#if KEEP
+        const size_t at = p * image + (size_t)y * width;
+        store_row(p_delta + at, x0, width, d);
+        store_row(p_resid + at, x0, width, res);
+#if FUSE
+        store_row(p_conf + at, x0, width, SEL(finite, cf, (floatv)0.0f));
+        store_row(p_depth + at, x0, width, dep);
+#else
+        store_row(p_conf + at, x0, width, cf);
+#endif
+#endif
+    }
+#if FUSE
+    floatv best_s = -1.0f;
+    intv peak = 0;
+    for (int p = 0; p < NP; ++p) {
+        for (int step = -1; step <= 1; ++step) {
+            const intv b = iv[p] + step;
+            floatv s = 0.0f;
+            for (int q = 0; q < NP; ++q) {
+                const intv gap = iv[q] - b;
+                s += SEL((gap <= 1) & (gap >= -1), vv[q], (floatv)0.0f);
+            }
+            const intv take = (b >= 0) & (b < bins)
+                              & ((s > best_s) | ((s == best_s) & (b < peak)));
+            best_s = SEL(take, s, best_s);
+            peak = SEL(take, b, peak);
+        }
+    }
+    floatv sw = 0.0f, swd = 0.0f, sv_in = 0.0f, sv = 0.0f;
+    for (int q = 0; q < NP; ++q) {
+        const intv gap = iv[q] - peak;
+        const intv in_peak = (gap <= 1) & (gap >= -1);
+        sw += SEL(in_peak, wv[q], (floatv)0.0f);
+        swd += SEL(in_peak, wv[q] * dv[q], (floatv)0.0f);
+        sv_in += SEL(in_peak, vv[q], (floatv)0.0f);
+        sv += vv[q];
+    }
+    floatv c = (sv_in / sv) * (sw / (1.0f + sw));
+    c = SEL(c == c, c, (floatv)0.0f);
+    const intv valid = c >= min_conf;
+    const floatv fused = (swd / sw + lo_lo) + lo_hi;
+    store_row(depth + (size_t)y * width, x0, width, SEL(valid, fused, (floatv)NAN));
+    store_row(conf + (size_t)y * width, x0, width,
+              SEL(valid, SEL(c < 1.0f, c, (floatv)1.0f), (floatv)0.0f));
+#endif
 }

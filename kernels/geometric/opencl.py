@@ -15,6 +15,7 @@ import functools
 import math
 import threading
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +29,13 @@ from kernels.geometric.plan import (
     plan_stack,
     quantum_scale,
 )
-from kernels.geometric.reference import GeometricParams, StackSearch, select_stack_windows
+from kernels.geometric.reference import (
+    DepthStack,
+    GeometricParams,
+    PairFields,
+    StackSearch,
+)
+from kernels.optics import PairDepthMap
 from kernels.runtime import BackendUnavailable, opencl_context, opencl_program
 from kernels.scale_space import BlurBank
 
@@ -79,8 +86,8 @@ class _Device:
             if ls % self.vw or ls // self.vw > self.max_wg:
                 continue
             nvec = -(-(ls + 2 * window_radius) // self.vw)
-            # two int64 window-sum arrays and two float moment arrays per side-level
-            if nz * (8 * 2 * nvec * self.vw + 4 * 2 * ls) <= 0.75 * self.local_mem:
+            # per side-level: int64 and float vertical window sums of P and R, float moments
+            if nz * (12 * 2 * nvec * self.vw + 4 * 2 * ls) <= 0.75 * self.local_mem:
                 return ls
         raise BackendUnavailable(
             f"OpenCL device has {self.local_mem} B of local memory, too little for {nz} "
@@ -99,129 +106,312 @@ def search_stack(
     threads: int | None = None,
 ) -> StackSearch:
     """:func:`kernels.geometric.reference.search_stack` on an OpenCL device."""
-    with _launch_lock:
-        return _search_stack(frames, pairs, intervals, bank, params, noise_sigma, device,
-                             threads)
-
-
-def _search_stack(frames: np.ndarray, pairs: Sequence[tuple[int, int]],
-                  intervals: Sequence[tuple[float, float]], bank: BlurBank,
-                  params: GeometricParams, noise_sigma: float, device: str | None,
-                  threads: int | None) -> StackSearch:
-    import pyopencl as cl
-
     frames = np.asarray(frames, dtype=np.float32)
+    out = _run(frames, 1.0, pairs, intervals, bank, params, noise_sigma, None, True, device,
+               threads)
+    kept = out.pairs
+    return StackSearch(kept.delta_sigma, kept.residual, kept.confidence)
+
+
+def depth_stack(
+    frames: np.ndarray,
+    pairs: Sequence[tuple[int, int]],
+    intervals: Sequence[tuple[float, float]],
+    bank: BlurBank,
+    params: GeometricParams,
+    noise_sigma: float,
+    depth_maps: Sequence[PairDepthMap],
+    depth_range: tuple[float, float],
+    bins: int = 32,
+    min_confidence: float = 0.05,
+    *,
+    scale: float = 1.0,
+    keep_pairs: bool = False,
+    device: str | None = None,
+    threads: int | None = None,
+) -> DepthStack:
+    """:func:`kernels.geometric.reference.depth_stack` on an OpenCL device: the search, the
+    window selection, Eq. 29 and the fusion all run in kernels (no pass over the stack on
+    the host). ``uint8``, ``uint16`` and ``float32`` frames are read as they are."""
+    if len(depth_maps) != len(pairs):
+        raise ValueError(f"{len(depth_maps)} depth maps for {len(pairs)} pairs")
+    if not bins >= 1:
+        raise ValueError(f"bins must be >= 1, got {bins}")
+    fusion = _Fusion(tuple(m.as_row() for m in depth_maps), tuple(sorted(depth_range)),
+                     int(bins), float(min_confidence))
+    return _run(frames, scale, pairs, intervals, bank, params, noise_sigma, fusion,
+                keep_pairs, device, threads)
+
+
+@dataclass(frozen=True)
+class _Fusion:
+    depth_maps: tuple[tuple[float, float, float, float], ...]
+    depth_range: tuple[float, float]
+    bins: int
+    min_confidence: float
+
+
+RAW_TYPES = {np.dtype(np.float32): "float", np.dtype(np.uint16): "ushort",
+             np.dtype(np.uint8): "uchar"}
+
+
+def _run(frames: np.ndarray, scale: float, pairs: Sequence[tuple[int, int]],
+         intervals: Sequence[tuple[float, float]], bank: BlurBank, params: GeometricParams,
+         noise_sigma: float, fusion: _Fusion | None, keep: bool, device: str | None,
+         threads: int | None) -> DepthStack:
+    frames = np.asarray(frames)
+    if frames.ndim != 3:
+        raise ValueError(f"frames must be (N, H, W), got shape {frames.shape}")
+    if frames.dtype not in RAW_TYPES:
+        frames = frames.astype(np.float32)
+    frames = np.ascontiguousarray(frames)
     _, height, width = frames.shape
-    if len(pairs) == 0:
-        empty = np.empty((0, height, width), np.float32)
-        return StackSearch(empty, empty.copy(), empty.copy())
+    n_pairs = len(pairs)
+    if n_pairs == 0 or height == 0 or width == 0:
+        return _empty(n_pairs, height, width, fusion is not None, keep)
     plan = plan_stack(pairs, intervals, bank, params, noise_sigma)
-    ctx, queue = opencl_context(device, threads)
-    dev = _Device(ctx)
-    vw, wr = dev.vw, plan.window_radius
-    pad = plan.pad
+    with _launch_lock:
+        ctx, queue = opencl_context(device, threads)
+        return _Strips(ctx, queue, frames, float(scale), plan, bank, params, noise_sigma,
+                       fusion, keep).run()
 
-    planes = FramePlanes.of(plan)
-    order, plane_of, n_planes = planes.order, planes.plane_of, planes.n_planes
-    z_frame, z_level = planes.z_frame, planes.z_level
 
-    ls = dev.pair_ls(plan.max_sides, wr)
-    n_blocks = -(-width // ls)
-    bank_cols = dev.bank_ls * vw
-    nvec = -(-(ls + 2 * wr) // vw)
-    lev_stride = -(-((n_blocks - 1) * ls + nvec * vw) // bank_cols) * bank_cols
-    src_cols = lev_stride + 2 * pad + vw
-    rows = _strip_rows(height, n_planes, lev_stride, wr, dev.is_cpu)
-    lev_rows = -(-(rows + 2 * wr) // BANK_ROWS) * BANK_ROWS
-    src_rows = lev_rows + 2 * pad
+def _empty(n_pairs: int, height: int, width: int, fused: bool, keep: bool) -> DepthStack:
+    shape = (n_pairs, height, width)
+    kept = PairFields(*(np.zeros(shape, np.float32) for _ in range(3)),
+                      np.full(shape, np.nan, np.float32)) if keep else None
+    return DepthStack(np.full((height, width), np.nan, np.float32),
+                      np.zeros((height, width), np.float32), kept)
 
-    mf = cl.mem_flags
-    taps = np.concatenate([bank.kernels[k] for k in range(plan.bank_levels)]).astype(np.float32)
-    offsets = np.cumsum([0] + [len(bank.kernels[k]) for k in range(plan.bank_levels)])[:-1]
-    var, inv_dt, ktable, inv_cell = _tables(bank, plan)
 
-    def const(a: np.ndarray) -> Any:
-        return cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(a))
+class _Strips:
+    """One call's buffers and launches: per strip of rows, pad → bank levels → pair searches
+    (into the ring of centred results) → window selection and fusion of the rows whose
+    shifted windows are all searched. The host only enqueues; results land in place."""
 
-    taps_b, off_b = const(taps), const(offsets.astype(np.int32))
-    rad_b = const(np.array(bank.radii[: plan.bank_levels], np.int32))
-    zf_b, zl_b = const(np.array(z_frame, np.int32)), const(np.array(z_level, np.int32))
-    var_b, idt_b, kt_b = const(var), const(inv_dt), const(ktable)
-    # two input buffers: the host pads the next strip while the device works on this one
-    src_bufs = [cl.Buffer(ctx, mf.READ_ONLY, 4 * len(order) * src_rows * src_cols)
-                for _ in range(2)]
-    lev_b = cl.Buffer(ctx, mf.READ_WRITE, 4 * n_planes * lev_rows * lev_stride)
-    n_pairs = len(plan.pairs)
-    out_stride = n_blocks * ls  # whole vectors per row; cropped to the width at the end
-    outs = [cl.Buffer(ctx, mf.WRITE_ONLY, 4 * max(1, n_pairs * height * out_stride))
-            for _ in range(3)]
+    def __init__(self, ctx: Any, queue: Any, frames: np.ndarray, scale: float, plan: StackPlan,
+                 bank: BlurBank, params: GeometricParams, noise_sigma: float,
+                 fusion: _Fusion | None, keep: bool) -> None:
+        import pyopencl as cl
 
-    bank_kernel = None
-    pair_kernels = {}
-    for p in plan.pairs:
-        options = (f"-DWR={wr}", f"-DNPTS={plan.points}", f"-DSLEV={p.search_levels}",
-                   f"-DVW={vw}", f"-DLS={ls}",
-                   f"-DQSCALE={quantum_scale(wr, frames):.1f}f")
-        program = opencl_program(ctx, _source(), options)
-        pair_kernels[p.search_levels] = _kernel(program, "pair_search")
-        bank_kernel = _kernel(program, "bank_levels")
-    nz_local = cl.LocalMemory(8 * plan.max_sides * nvec * vw)  # int64 window sums
-    mz_local = cl.LocalMemory(4 * plan.max_sides * ls)
-    vloc = cl.LocalMemory(4 * BANK_ROWS * (bank_cols + 2 * plan.r_max + vw))
-    rows_per_group = max(8, -(-rows // 2)) if dev.is_cpu else 8
+        self.cl, self.ctx, self.queue = cl, ctx, queue
+        self.frames, self.scale, self.plan, self.params = frames, scale, plan, params
+        self.bank = bank
+        self.noise_sigma, self.fusion, self.keep = noise_sigma, fusion, keep
+        self.dev = dev = _Device(ctx)
+        _, self.height, self.width = frames.shape
+        vw, wr = dev.vw, plan.window_radius
+        self.pad = plan.pad
+        self.planes = FramePlanes.of(plan)
+        self.ls = ls = dev.pair_ls(plan.max_sides, wr)
+        self.n_blocks = -(-self.width // ls)
+        self.bank_cols = dev.bank_ls * vw
+        self.nvec = -(-(ls + 2 * wr) // vw)
+        self.lev_cols = -(-((self.n_blocks - 1) * ls + self.nvec * vw) // self.bank_cols) \
+            * self.bank_cols
+        self.src_cols = self.lev_cols + 2 * self.pad + vw
+        self.rows = _strip_rows(self.height, self.planes.n_planes, self.lev_cols, wr,
+                                dev.is_cpu)
+        self.lev_rows = -(-(self.rows + 2 * wr) // BANK_ROWS) * BANK_ROWS
+        self.src_rows = self.lev_rows + 2 * self.pad
+        self.shift = params.window_radius if len(params.window_offsets) > 1 else 0
+        self.ring = min(self.height, self.rows + 2 * self.shift) if self.shift else self.rows
+        self.ring_stride = self.n_blocks * ls
 
-    pair_order = _chained(plan)
-    host_src = [np.empty((len(order), src_rows, src_cols), np.float32) for _ in range(2)]
-    copied: list[Any] = [None, None]
-    for strip, y0 in enumerate(range(0, height, rows)):
-        slot = strip % 2
-        if copied[slot] is not None:
-            copied[slot].wait()  # the copy that last read this host buffer is done
-        src_b, host = src_bufs[slot], host_src[slot]
-        y1 = min(height, y0 + rows)
-        src_r, src_c = padded_rows_cols(y0, y0 + src_rows - 2 * pad, pad, height, width,
-                                        src_cols - 2 * pad)
-        for s, f in enumerate(order):
-            host[s] = frames[f][np.ix_(src_r, src_c)]
-        copied[slot] = cl.enqueue_copy(queue, src_b, host, is_blocking=False)
-        out_rows = y1 - y0
-        groups = -(-out_rows // rows_per_group)
-        blurred: set[int] = set()
-        for index in pair_order:
-            p = plan.pairs[index]
-            # a frame's levels are made just before the first pair that reads them, so that
-            # pairs mostly read levels that are still in cache
-            for f in (p.i, p.j):
-                if f in blurred:
-                    continue
-                blurred.add(f)
-                bank_kernel(queue, (lev_stride // vw, lev_rows // BANK_ROWS, plan.need[f]),
-                            (dev.bank_ls, 1, 1),
-                            src_b, np.int32(src_rows), np.int32(src_cols), np.int32(pad),
-                            zf_b, zl_b, taps_b, off_b, rad_b,
-                            lev_b, np.int32(lev_rows), np.int32(lev_stride), vloc,
-                            global_offset=(0, 0, plane_of[f]))
-            pair_kernels[p.search_levels](
-                queue, (n_blocks * ls // vw, groups), (ls // vw, 1),
-                lev_b, np.int32(lev_rows), np.int32(lev_stride),
-                np.int32(plane_of[p.i]), np.int32(plane_of[p.j]), np.int32(p.n_neg),
-                np.int32(plane_of[p.j]), np.int32(plane_of[p.i]), np.int32(p.n_pos),
-                var_b, idt_b, kt_b, np.int32(len(ktable)), np.float32(inv_cell),
-                np.float32(p.alpha), np.float32(p.beta),
-                np.float32(plan.noise_floor), np.float32(plan.noise_var),
-                np.float32(min(p.inv_span2, 3e38)),
-                np.int32(out_rows), np.int32(rows_per_group),
-                *outs, np.int32((index * height + y0) * out_stride), np.int32(out_stride),
-                nz_local, nz_local, mz_local, mz_local)
+    # ------------------------------------------------------------------ buffers and programs
+    def _buffers(self) -> None:
+        cl, ctx, plan, bank = self.cl, self.ctx, self.plan, self.bank
+        mf = cl.mem_flags
 
-    result = []
-    for buf in outs:
-        host = np.empty((n_pairs, height, out_stride), np.float32)
-        if host.size:
-            cl.enqueue_copy(queue, host, buf)
-        result.append(np.ascontiguousarray(host[..., :width]))
-    queue.finish()
-    return select_stack_windows(StackSearch(*result), noise_sigma, params)
+        def const(a: np.ndarray) -> Any:
+            return cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                             hostbuf=np.ascontiguousarray(a))
+
+        levels = plan.bank_levels
+        taps = np.concatenate([bank.kernels[k] for k in range(levels)]).astype(np.float32)
+        offsets = np.cumsum([0] + [len(bank.kernels[k]) for k in range(levels)])[:-1]
+        var, inv_dt, ktable, inv_cell = _tables(bank, plan)
+        self.n_cells, self.inv_cell = len(ktable), inv_cell
+        order = self.planes.order
+        slot_levels = np.array([plan.need[f] for f in order], np.int32)
+        block_floats = self.lev_rows * self.lev_cols  # floats of one level, all blocks
+        slot_base = np.concatenate([[0], np.cumsum(slot_levels * block_floats)[:-1]])
+        self.slot_base = {f: int(b) for f, b in zip(order, slot_base, strict=True)}
+        self.slot_levels = {f: int(n) for f, n in zip(order, slot_levels, strict=True)}
+        self.taps_b, self.off_b = const(taps), const(offsets.astype(np.int32))
+        self.rad_b = const(np.array(bank.radii[:levels], np.int32))
+        self.zf_b = const(np.array(self.planes.z_frame, np.int32))
+        self.zl_b = const(np.array(self.planes.z_level, np.int32))
+        self.sb_b, self.sl_b = const(slot_base.astype(np.int32)), const(slot_levels)
+        self.var_b, self.idt_b, self.kt_b = const(var), const(inv_dt), const(ktable)
+        self.order_b = const(np.array(order, np.int32))
+        n_strips = -(-self.height // self.rows)
+        # padded row t of the whole call is image row t - pad; a strip at y0 starts at t = y0
+        rows, cols = padded_rows_cols(0, n_strips * self.rows + self.lev_rows, self.pad,
+                                      self.height, self.width, self.src_cols - 2 * self.pad)
+        self.rows_b, self.cols_b = const(rows.astype(np.int32)), const(cols.astype(np.int32))
+
+        host = mf.USE_HOST_PTR if self.dev.is_cpu else mf.COPY_HOST_PTR
+        self.raw_b = cl.Buffer(ctx, mf.READ_ONLY | host, hostbuf=self.frames)
+        self.src_b = cl.Buffer(ctx, mf.READ_WRITE,
+                               4 * len(order) * self.src_rows * self.src_cols)
+        self.lev_b = cl.Buffer(ctx, mf.READ_WRITE, 4 * int(slot_levels.sum()) * block_floats)
+        n_pairs = len(plan.pairs)
+        self.ring_b = [cl.Buffer(ctx, mf.READ_WRITE, 4 * n_pairs * self.ring * self.ring_stride)
+                       for _ in range(3)]
+
+        h, w = self.height, self.width
+        fused = self.fusion is not None
+        self.host_out: dict[str, np.ndarray] = {}
+        if fused:
+            self.host_out["depth"] = np.empty((h, w), np.float32)
+            self.host_out["confidence"] = np.empty((h, w), np.float32)
+        if self.keep:
+            for name in ("delta_sigma", "residual", "confidence_p", "depth_p"):
+                if name != "depth_p" or fused:
+                    self.host_out[name] = np.empty((n_pairs, h, w), np.float32)
+        flags = mf.WRITE_ONLY | (mf.USE_HOST_PTR if self.dev.is_cpu else 0)
+        self.out_b = {name: cl.Buffer(ctx, flags, hostbuf=a) if self.dev.is_cpu
+                      else cl.Buffer(ctx, mf.WRITE_ONLY, a.nbytes)
+                      for name, a in self.host_out.items()}
+        self.dummy_b = cl.Buffer(ctx, mf.WRITE_ONLY, 4 * self.dev.vw)
+        maps = np.array(self.fusion.depth_maps if fused else [(0.0,) * 4] * n_pairs,
+                        np.float32).reshape(-1)
+        self.map_b = const(maps)
+
+    def _programs(self) -> None:
+        plan, vw, wr = self.plan, self.dev.vw, self.plan.window_radius
+        common = (f"-DWR={wr}", f"-DNPTS={plan.points}", f"-DVW={vw}", f"-DLS={self.ls}",
+                  f"-DBW={vw if self.dev.is_cpu else self.ls}",
+                  f"-DQSCALE={quantum_scale(wr, self.frames, self.scale):.1f}f",
+                  f"-DRAW_T={RAW_TYPES[self.frames.dtype]}", f"-DNP={len(plan.pairs)}",
+                  f"-DSHIFT={int(self.shift > 0)}", f"-DFUSE={int(self.fusion is not None)}",
+                  f"-DKEEP={int(self.keep)}")
+        self.pair_kernels = {}
+        for p in plan.pairs:
+            program = opencl_program(self.ctx, _source(), common + (f"-DSLEV={p.search_levels}",))
+            self.pair_kernels[p.search_levels] = _kernel(program, "pair_search")
+        self.bank_kernel = _kernel(program, "bank_levels")
+        self.pad_kernel = _kernel(program, "pad_strip")
+        self.fuse_kernel = _kernel(program, "fuse_pairs")
+
+    # ------------------------------------------------------------------ launches
+    def run(self) -> DepthStack:
+        cl, queue, plan, dev = self.cl, self.queue, self.plan, self.dev
+        self._buffers()
+        self._programs()
+        vw, ls, wr = dev.vw, self.ls, plan.window_radius
+        order = self.planes.order
+        nz = plan.max_sides
+        nz_local = cl.LocalMemory(8 * nz * self.nvec * vw)  # int64 vertical window sums
+        vf_local = cl.LocalMemory(4 * nz * self.nvec * vw)  # the same as floats
+        mz_local = cl.LocalMemory(4 * nz * ls)
+        vloc = cl.LocalMemory(4 * BANK_ROWS * (self.bank_cols + 2 * plan.r_max + vw))
+        rows_per_group = max(8, -(-self.rows // 2)) if dev.is_cpu else 8
+        pair_order = _chained(plan)
+        fuse_local = None if dev.is_cpu else (min(dev.max_wg, 64), 1)
+        fuse_cols = -(-self.width // vw)
+        if fuse_local is not None:
+            fuse_cols = -(-fuse_cols // fuse_local[0]) * fuse_local[0]
+        height = self.height
+        fused_to = 0
+        for y0 in range(0, height, self.rows):
+            y1 = min(height, y0 + self.rows)
+            self.pad_kernel(queue, (self.src_cols, self.src_rows, len(order)), None,
+                            self.raw_b, np.int32(height), np.int32(self.width), self.order_b,
+                            self.rows_b, np.int32(y0), self.cols_b, np.float32(self.scale),
+                            self.src_b, np.int32(self.src_rows), np.int32(self.src_cols))
+            out_rows = y1 - y0
+            groups = -(-out_rows // rows_per_group)
+            blurred: set[int] = set()
+            for index in pair_order:
+                p = plan.pairs[index]
+                # a frame's levels are made just before the first pair that reads them, so
+                # that pairs mostly read levels that are still in cache
+                for f in (p.i, p.j):
+                    if f in blurred:
+                        continue
+                    blurred.add(f)
+                    self.bank_kernel(
+                        queue, (self.lev_cols // vw, self.lev_rows // BANK_ROWS, plan.need[f]),
+                        (dev.bank_ls, 1, 1),
+                        self.src_b, np.int32(self.src_rows), np.int32(self.src_cols),
+                        np.int32(self.pad), self.zf_b, self.zl_b, self.taps_b, self.off_b,
+                        self.rad_b, self.sb_b, self.sl_b, self.lev_b, np.int32(self.lev_rows),
+                        vloc, global_offset=(0, 0, self.planes.plane_of[f]))
+                base, nl = self.slot_base, self.slot_levels
+                self.pair_kernels[p.search_levels](
+                    queue, (self.n_blocks * ls // vw, groups), (ls // vw, 1),
+                    self.lev_b, np.int32(self.lev_rows),
+                    np.int32(base[p.i]), np.int32(nl[p.i]), np.int32(base[p.j]),
+                    np.int32(nl[p.j]), np.int32(p.n_neg),
+                    np.int32(base[p.j]), np.int32(nl[p.j]), np.int32(base[p.i]),
+                    np.int32(nl[p.i]), np.int32(p.n_pos),
+                    self.var_b, self.idt_b, self.kt_b, np.int32(self.n_cells),
+                    np.float32(self.inv_cell), np.float32(p.alpha), np.float32(p.beta),
+                    np.float32(plan.noise_floor), np.float32(plan.noise_var),
+                    np.float32(min(p.inv_span2, 3e38)),
+                    np.int32(out_rows), np.int32(rows_per_group),
+                    *self.ring_b, np.int32(y0), np.int32(self.ring),
+                    np.int32(index * self.ring * self.ring_stride), np.int32(self.ring_stride),
+                    nz_local, nz_local, vf_local, vf_local, mz_local, mz_local)
+            # rows whose windows, shifted by up to R rows, are all searched now
+            ready = height if y1 == height else y1 - self.shift
+            if ready > fused_to:
+                self._fuse(fused_to, ready, fuse_cols, fuse_local)
+                fused_to = ready
+        return self._results()
+
+    def _fuse(self, y_first: int, y_end: int, cols: int,
+              local: tuple[int, int] | None) -> None:
+        params, fusion = self.params, self.fusion
+        out = self.out_b
+        if fusion is not None:
+            lo, hi = fusion.depth_range
+            lo_hi = np.float32(lo)
+            lo_lo = np.float32(lo - float(lo_hi))
+            inv_width = np.float32(fusion.bins / (hi - lo))
+            bins, min_conf = np.int32(fusion.bins), np.float32(fusion.min_confidence)
+        else:
+            lo_hi = lo_lo = inv_width = np.float32(0)
+            bins, min_conf = np.int32(1), np.float32(0)
+        d = self.dummy_b
+        self.fuse_kernel(
+            self.queue, (cols, y_end - y_first), local,
+            *self.ring_b, np.int32(self.ring), np.int32(self.ring_stride),
+            np.int32(self.height), np.int32(self.width), np.int32(y_first),
+            np.float32(params.window_switch_noise * self.noise_sigma**2),
+            np.float32(1.0 + params.window_switch_margin), self.map_b,
+            lo_hi, lo_lo, inv_width, bins, min_conf,
+            out.get("depth", d), out.get("confidence", d), out.get("delta_sigma", d),
+            out.get("residual", d), out.get("confidence_p", d), out.get("depth_p", d))
+
+    def _results(self) -> DepthStack:
+        cl, queue = self.cl, self.queue
+        if self.dev.is_cpu:
+            # the buffers use the host arrays; mapping makes the kernels' writes visible
+            for name, buf in self.out_b.items():
+                a = self.host_out[name]
+                mapped, _ = cl.enqueue_map_buffer(queue, buf, cl.map_flags.READ, 0, a.shape,
+                                                  a.dtype, is_blocking=True)
+                del mapped
+        else:
+            events = [cl.enqueue_copy(queue, self.host_out[n], b, is_blocking=False)
+                      for n, b in self.out_b.items()]
+            cl.wait_for_events(events)
+        queue.finish()
+        o = self.host_out
+        h, w = self.height, self.width
+        kept = None
+        if self.keep:
+            depth_p = o.get("depth_p")
+            kept = PairFields(o["delta_sigma"], o["residual"], o["confidence_p"],
+                              depth_p if depth_p is not None
+                              else np.full_like(o["delta_sigma"], np.nan))
+        if self.fusion is None:
+            return DepthStack(np.full((h, w), np.nan, np.float32),
+                              np.zeros((h, w), np.float32), kept)
+        return DepthStack(o["depth"], o["confidence"], kept)
 
 
 def _chained(plan: StackPlan) -> list[int]:
@@ -240,7 +430,7 @@ def _strip_rows(height: int, n_planes: int, lev_stride: int, wr: int, is_cpu: bo
     """Output rows per strip: 64 on CPUs (cache), the whole image on GPUs, within budget."""
     per_row = 4 * n_planes * lev_stride
     fit = STRIP_BUDGET // max(per_row, 1) - 2 * wr - 1
-    preferred = 64 if is_cpu else height
+    preferred = 128 if is_cpu else height
     return int(max(8, min(height, preferred, fit)))
 
 

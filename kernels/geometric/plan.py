@@ -135,18 +135,26 @@ class FramePlanes:
         return len(self.z_level)
 
 
-def quantum_scale(window_radius: int, frames: NDArray) -> float:
+def quantum_scale(window_radius: int, frames: NDArray, scale: float = 1.0) -> float:
     """``1/quantum`` of the fast backends' integer window sums (a power of two).
 
     Squares of differences of frames in ``[0, 1]`` are at most 1; a window holds
     ``(2R + 1)²`` of them, and their sum in quanta must stay below ``2⁶³``. At ``2⁻⁴⁰`` a
     float32 square is kept to far below its own rounding, so the sums are exact and at least
-    as precise as float32 running sums. Frames spanning more than 1 get a coarser quantum. The
-    pipeline scales frames to ``[0, 1]``, so every tile of a stack uses the same quantum:
-    integer sums do not depend on where a sliding sum starts, which is what makes a tile's
-    result equal the whole image's.
+    as precise as float32 running sums. Frames spanning more than 1 get a coarser quantum.
+
+    The span is that of the values ``frames · scale``: for integer frames the span their type
+    allows (so every tile of a stack gets the same quantum without looking at the pixels),
+    for float frames the span found. The pipeline reads integer frames (and float frames
+    scaled to ``[0, 1]``), so every tile of a stack uses the same quantum: integer sums do not
+    depend on where a sliding sum starts, which is what makes a tile's result equal the whole
+    image's.
     """
-    span = float(np.max(frames) - np.min(frames)) if frames.size else 1.0
+    if frames.dtype.kind in "ui":
+        info = np.iinfo(frames.dtype)
+        span = (float(info.max) - float(info.min)) * abs(scale)
+    else:
+        span = float(np.max(frames) - np.min(frames)) * abs(scale) if frames.size else 1.0
     bound = 2.0 ** math.ceil(math.log2(max(1.0, span) ** 2))
     room = (2**63 - 1) / ((2 * window_radius + 1) ** 2 * bound)
     return 2.0 ** min(40, math.floor(math.log2(room)))

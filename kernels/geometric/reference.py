@@ -49,6 +49,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
+from kernels.fusion import fuse_pair_depths
+from kernels.optics import PairDepthMap
 from kernels.scale_space import BlurBank, blur_levels
 
 FloatArray = NDArray[np.float32]
@@ -364,6 +366,63 @@ def search_stack(
         for f in [f for f, last in last_use.items() if last == p]:
             cache.pop(f, None)
     return select_stack_windows(StackSearch(*out), noise_sigma, params)
+
+
+@dataclass(frozen=True)
+class PairFields:
+    """Per-pair fields of a fused stack, each ``(P, H, W)``: the search's ``Δσ``, mean squared
+    residual and confidence after the window selection (the confidence 0 where the pair has
+    no depth), and the pair's depth (Eq. 29, NaN where no depth is consistent with ``Δσ``)."""
+
+    delta_sigma: FloatArray
+    residual: FloatArray
+    confidence: FloatArray
+    depth: FloatArray
+
+
+@dataclass(frozen=True)
+class DepthStack:
+    """Fused depth and confidence ``(H, W)``; the per-pair fields only when asked for."""
+
+    depth: FloatArray
+    confidence: FloatArray
+    pairs: PairFields | None = None
+
+
+def depth_stack(
+    frames: NDArray,
+    pairs: Sequence[tuple[int, int]],
+    intervals: Sequence[tuple[float, float]],
+    bank: BlurBank,
+    params: GeometricParams,
+    noise_sigma: float,
+    depth_maps: Sequence[PairDepthMap],
+    depth_range: tuple[float, float],
+    bins: int = 32,
+    min_confidence: float = 0.05,
+    *,
+    scale: float = 1.0,
+    keep_pairs: bool = False,
+) -> DepthStack:
+    """The geometric method on a stack ``(N, H, W)``: depth and confidence (§2.2, §3).
+
+    The composition of :func:`search_stack` (with the window selection), Eq. 29 per pair
+    (``depth_maps``, :meth:`kernels.optics.Sweep.depth_map`) and the K-pair fusion of
+    :func:`kernels.fusion.fuse_pair_depths`; the fast backends run it in their kernels.
+    ``frames`` are taken times ``scale`` (``1/65535`` for uint16 frames, say).
+    """
+    if len(depth_maps) != len(pairs):
+        raise ValueError(f"{len(depth_maps)} depth maps for {len(pairs)} pairs")
+    frames = np.asarray(frames).astype(np.float32) * np.float32(scale)
+    found = search_stack(frames, pairs, intervals, bank, params, noise_sigma)
+    depths = np.empty_like(found.delta_sigma)
+    for p, m in enumerate(depth_maps):
+        depths[p] = m(found.delta_sigma[p])
+    confidence = np.where(np.isfinite(depths), found.confidence, 0).astype(np.float32)
+    depth, fused = fuse_pair_depths(depths, confidence, depth_range, bins, min_confidence)
+    kept = PairFields(found.delta_sigma, found.residual, confidence, depths) \
+        if keep_pairs else None
+    return DepthStack(depth, fused, kept)
 
 
 def _levels_needed(

@@ -32,7 +32,13 @@ from kernels.geometric.plan import (
     plan_stack,
     quantum_scale,
 )
-from kernels.geometric.reference import GeometricParams, StackSearch, select_stack_windows
+from kernels.geometric.reference import (
+    DepthStack,
+    GeometricParams,
+    PairFields,
+    StackSearch,
+)
+from kernels.optics import PairDepthMap
 from kernels.runtime import BackendUnavailable, init_taichi, taichi_info, taichi_lock
 from kernels.scale_space import BlurBank
 
@@ -256,9 +262,101 @@ def _kernels(ti: Any) -> dict[str, Any]:
             out_resid[pair, out_row0 + r, x] = resid
             out_conf[pair, out_row0 + r, x] = contrast / (1.0 + var_u * inv_span2)
 
+    @ti.kernel
+    def select_pairs(delta: nd(dtype=f32, ndim=3), resid: nd(dtype=f32, ndim=3),
+                     conf: nd(dtype=f32, ndim=3), n_pairs: i32, height: i32, width: i32,
+                     shift: i32, switch_noise: f32, switch_factor: f32,
+                     maps: nd(dtype=f32, ndim=2), with_depth: i32,
+                     s_delta: nd(dtype=f32, ndim=3), s_resid: nd(dtype=f32, ndim=3),
+                     s_conf: nd(dtype=f32, ndim=3), s_depth: nd(dtype=f32, ndim=3)):
+        # shiftable windows (reference.select_windows), then Eq. 29 (optics.PairDepthMap)
+        for p, y, x in ti.ndrange(n_pairs, height, width):
+            d, res, cf = delta[p, y, x], resid[p, y, x], conf[p, y, x]
+            if shift > 0 and res > switch_noise:
+                half_conf = 0.5 * cf
+                for o in range(4):
+                    dy = 0 if o < 2 else (-shift if o == 2 else shift)
+                    dx = (-shift if o == 0 else shift) if o < 2 else 0
+                    yy = ti.math.clamp(y + dy, 0, height - 1)
+                    xx = ti.math.clamp(x + dx, 0, width - 1)
+                    ro, co = resid[p, yy, xx], conf[p, yy, xx]
+                    if ro * switch_factor < res and co >= half_conf:
+                        d, res, cf = delta[p, yy, xx], ro, co
+            dep = ti.math.nan
+            if with_depth:
+                u = d * ti.abs(d)
+                if maps[p, 0] == 0.0:
+                    dep = maps[p, 1] + maps[p, 2] * u
+                else:
+                    t = 1.0 + maps[p, 2] * u
+                    if t >= 0.0:
+                        xq = maps[p, 2] * u / (1.0 + ti.sqrt(t))
+                        dep = 1.0 / (maps[p, 1] - maps[p, 3] * xq)
+                        if not (dep > 0.0 and dep < ti.math.inf):
+                            dep = ti.math.nan
+                if not (dep == dep):
+                    cf = 0.0
+            s_delta[p, y, x], s_resid[p, y, x], s_conf[p, y, x] = d, res, cf
+            s_depth[p, y, x] = dep
+
+    @ti.kernel
+    def fuse(s_conf: nd(dtype=f32, ndim=3), s_depth: nd(dtype=f32, ndim=3), n_pairs: i32,
+             height: i32, width: i32, lo_hi: f32, lo_lo: f32, inv_width: f32, bins: i32,
+             min_conf: f32, depth: nd(dtype=f32, ndim=2), conf: nd(dtype=f32, ndim=2)):
+        # kernels/fusion.py: the three-bin mode of the vote histogram lies next to a vote,
+        # so the candidates are the votes' bins and their neighbours (ties: lowest bin)
+        for y, x in ti.ndrange(height, width):
+            best_s, peak = -1.0, 0
+            for p in range(n_pairs):
+                ip = _bin(s_depth[p, y, x], lo_hi, lo_lo, inv_width, bins)
+                for step in range(-1, 2):
+                    b = ip + step
+                    if 0 <= b < bins:
+                        total = 0.0
+                        for q in range(n_pairs):
+                            gap = _bin(s_depth[q, y, x], lo_hi, lo_lo, inv_width, bins) - b
+                            if -1 <= gap <= 1:
+                                total += _vote(s_conf[q, y, x], s_depth[q, y, x])
+                        if total > best_s or (total == best_s and b < peak):
+                            best_s, peak = total, b
+            sw, swd, sv_in, sv = 0.0, 0.0, 0.0, 0.0
+            for q in range(n_pairs):
+                dq = s_depth[q, y, x]
+                v = _vote(s_conf[q, y, x], dq)
+                sv += v
+                gap = _bin(dq, lo_hi, lo_lo, inv_width, bins) - peak
+                if -1 <= gap <= 1 and dq == dq:
+                    w = v / (1.0 - v)
+                    sw += w
+                    swd += w * ((dq - lo_hi) - lo_lo)
+                    sv_in += v
+            c = (sv_in / sv) * (sw / (1.0 + sw))
+            if not (c == c):
+                c = 0.0
+            if c >= min_conf:
+                depth[y, x] = (swd / sw + lo_lo) + lo_hi
+                conf[y, x] = ti.min(c, 1.0)
+            else:
+                depth[y, x] = ti.math.nan
+                conf[y, x] = 0.0
+
+    @ti.func
+    def _vote(c: f32, d: f32) -> f32:
+        v = 0.0
+        if d == d:
+            v = ti.math.clamp(c, 0.0, 0.999)
+        return v
+
+    @ti.func
+    def _bin(d: f32, lo_hi: f32, lo_lo: f32, inv_width: f32, bins: i32) -> i32:
+        b = 0.0
+        if d == d:
+            b = ti.math.clamp(((d - lo_hi) - lo_lo) * inv_width, 0.0, bins - 1.0)
+        return ti.cast(b, i32)
+
     return {"vertical_blur": vertical_blur, "horizontal_blur": horizontal_blur,
             "vertical_sums": vertical_sums, "horizontal_sums": horizontal_sums,
-            "search": search}
+            "search": search, "select_pairs": select_pairs, "fuse": fuse}
 
 
 def search_stack(
@@ -274,16 +372,91 @@ def search_stack(
 ) -> StackSearch:
     """:func:`kernels.geometric.reference.search_stack` with Taichi."""
     frames = np.asarray(frames, dtype=np.float32)
+    kept = _run(frames, 1.0, pairs, intervals, bank, params, noise_sigma, None, True, device,
+                threads).pairs
+    return StackSearch(kept.delta_sigma, kept.residual, kept.confidence)
+
+
+def depth_stack(
+    frames: np.ndarray,
+    pairs: Sequence[tuple[int, int]],
+    intervals: Sequence[tuple[float, float]],
+    bank: BlurBank,
+    params: GeometricParams,
+    noise_sigma: float,
+    depth_maps: Sequence[PairDepthMap],
+    depth_range: tuple[float, float],
+    bins: int = 32,
+    min_confidence: float = 0.05,
+    *,
+    scale: float = 1.0,
+    keep_pairs: bool = False,
+    device: str | None = None,
+    threads: int | None = None,
+) -> DepthStack:
+    """:func:`kernels.geometric.reference.depth_stack` with Taichi: search, window selection,
+    Eq. 29 and fusion in Taichi kernels."""
+    if len(depth_maps) != len(pairs):
+        raise ValueError(f"{len(depth_maps)} depth maps for {len(pairs)} pairs")
+    if not bins >= 1:
+        raise ValueError(f"bins must be >= 1, got {bins}")
+    fusion = (np.array([m.as_row() for m in depth_maps], np.float32).reshape(-1, 4),
+              tuple(sorted(depth_range)), int(bins), float(min_confidence))
+    return _run(np.asarray(frames), scale, pairs, intervals, bank, params, noise_sigma,
+                fusion, keep_pairs, device, threads)
+
+
+def _run(frames: np.ndarray, scale: float, pairs: Sequence[tuple[int, int]],
+         intervals: Sequence[tuple[float, float]], bank: BlurBank, params: GeometricParams,
+         noise_sigma: float, fusion: tuple | None, keep: bool, device: str | None,
+         threads: int | None) -> DepthStack:
     n_pairs = len(pairs)
     _, height, width = frames.shape
-    if n_pairs == 0:
-        empty = np.empty((0, height, width), np.float32)
-        return StackSearch(empty, empty.copy(), empty.copy())
+    if n_pairs == 0 or height == 0 or width == 0:
+        shape = (n_pairs, height, width)
+        kept = PairFields(*(np.zeros(shape, np.float32) for _ in range(3)),
+                          np.full(shape, np.nan, np.float32)) if keep else None
+        return DepthStack(np.full((height, width), np.nan, np.float32),
+                          np.zeros((height, width), np.float32), kept)
     plan = plan_stack(pairs, intervals, bank, params, noise_sigma)
     ti = init_taichi(_arch(device), threads)
     k = _kernels(ti)
-    wr, pad = plan.window_radius, plan.pad
+    with taichi_lock():
+        outs = _search(ti, k, frames, scale, plan, bank, device)
+        sel = [ti.ndarray(ti.f32, (n_pairs, height, width)) for _ in range(4)]
+        shift = params.window_radius if len(params.window_offsets) > 1 else 0
+        maps = fusion[0] if fusion is not None else np.zeros((n_pairs, 4), np.float32)
+        maps_n = ti.ndarray(ti.f32, maps.shape)
+        maps_n.from_numpy(maps)
+        k["select_pairs"](*outs, n_pairs, height, width, shift,
+                          params.window_switch_noise * noise_sigma**2,
+                          1.0 + params.window_switch_margin, maps_n, int(fusion is not None),
+                          *sel)
+        depth = np.full((height, width), np.nan, np.float32)
+        confidence = np.zeros((height, width), np.float32)
+        if fusion is not None:
+            _, (lo, hi), bins, min_conf = fusion
+            lo_hi = float(np.float32(lo))
+            depth_n = ti.ndarray(ti.f32, (height, width))
+            conf_n = ti.ndarray(ti.f32, (height, width))
+            k["fuse"](sel[2], sel[3], n_pairs, height, width, lo_hi, lo - lo_hi,
+                      bins / (hi - lo), bins, min_conf, depth_n, conf_n)
+            depth, confidence = depth_n.to_numpy(), conf_n.to_numpy()
+        kept = None
+        if keep:
+            arrays = [a.to_numpy() for a in sel]
+            if fusion is None:
+                arrays[3] = np.full_like(arrays[0], np.nan)
+            kept = PairFields(*arrays)
+    return DepthStack(depth, confidence, kept)
 
+
+def _search(ti: Any, k: dict[str, Any], frames: np.ndarray, scale: float, plan: Any,
+            bank: BlurBank, device: str | None) -> list[Any]:
+    """The centred search of every pair: ``(Δσ, residual, confidence)`` ndarrays."""
+    n_pairs = len(plan.pairs)
+    _, height, width = frames.shape
+    wr, pad = plan.window_radius, plan.pad
     planes = FramePlanes.of(plan)
     order, plane_of, n_planes = planes.order, planes.plane_of, planes.n_planes
     z_frame, z_level = planes.z_frame, planes.z_level
@@ -314,44 +487,43 @@ def search_stack(
         arr.from_numpy(np.ascontiguousarray(a))
         return arr
 
-    with taichi_lock():
-        taps_n, off_n = nd(taps), nd(offsets.astype(np.int32))
-        rad_n = nd(np.array(bank.radii[: plan.bank_levels], np.int32))
-        zf_n, zl_n = nd(np.array(z_frame, np.int32)), nd(np.array(z_level, np.int32))
-        var_n, idt_n, kt_n = nd(var), nd(inv_dt.astype(np.float32)), nd(ktable)
-        src_n = ti.ndarray(ti.f32, (len(order), src_rows, src_cols))
-        vert_n = ti.ndarray(ti.f32, (n_planes, lev_rows, src_cols))
-        lev_n = ti.ndarray(ti.f32, (n_planes, lev_rows, lev_cols))
-        vsp_n = ti.ndarray(ti.i64, (nz, rows, lev_cols))
-        vsr_n = ti.ndarray(ti.i64, (nz, rows, lev_cols))
-        mp_n = ti.ndarray(ti.f32, (nz, rows, width))
-        mr_n = ti.ndarray(ti.f32, (nz, rows, width))
-        outs = [ti.ndarray(ti.f32, (n_pairs, height, width)) for _ in range(3)]
-        qscale = quantum_scale(wr, frames)
-        host_src = np.empty((len(order), src_rows, src_cols), np.float32)
-        for y0 in range(0, height, rows):
-            out_rows = min(height, y0 + rows) - y0
-            src_r, src_c = padded_rows_cols(y0, y0 + src_rows - 2 * pad, pad, height, width,
-                                            src_cols - 2 * pad)
-            for s, f in enumerate(order):
-                host_src[s] = frames[f][np.ix_(src_r, src_c)]
-            src_n.from_numpy(host_src)
-            k["vertical_blur"](src_n, vert_n, zf_n, zl_n, taps_n, off_n, rad_n, n_planes,
-                               lev_rows, vert_blocks, plan.r_max)
-            k["horizontal_blur"](vert_n, lev_n, zl_n, taps_n, off_n, rad_n, n_planes,
-                                 lev_rows, lev_blocks, pad - wr)
-            for index, p in enumerate(plan.pairs):
-                k["vertical_sums"](lev_n, vsp_n, vsr_n, plane_of[p.i], plane_of[p.j], p.n_neg,
-                                   plane_of[p.j], plane_of[p.i], p.n_pos, out_rows, lev_blocks,
-                                   wr, qscale)
-                k["horizontal_sums"](vsp_n, vsr_n, mp_n, mr_n, p.n_neg + p.n_pos, out_rows,
-                                     width, wr, qscale)
-                k["search"](mp_n, mr_n, var_n, idt_n, kt_n, len(ktable), inv_cell, p.n_neg,
-                            p.n_pos, p.alpha, p.beta, plan.points, p.search_levels,
-                            plan.noise_floor, plan.noise_var, min(p.inv_span2, 3e38),
-                            float(plan.area), out_rows, width, *outs, index, y0)
-        result = StackSearch(*(arr.to_numpy() for arr in outs))
-    return select_stack_windows(result, noise_sigma, params)
+    taps_n, off_n = nd(taps), nd(offsets.astype(np.int32))
+    rad_n = nd(np.array(bank.radii[: plan.bank_levels], np.int32))
+    zf_n, zl_n = nd(np.array(z_frame, np.int32)), nd(np.array(z_level, np.int32))
+    var_n, idt_n, kt_n = nd(var), nd(inv_dt.astype(np.float32)), nd(ktable)
+    src_n = ti.ndarray(ti.f32, (len(order), src_rows, src_cols))
+    vert_n = ti.ndarray(ti.f32, (n_planes, lev_rows, src_cols))
+    lev_n = ti.ndarray(ti.f32, (n_planes, lev_rows, lev_cols))
+    vsp_n = ti.ndarray(ti.i64, (nz, rows, lev_cols))
+    vsr_n = ti.ndarray(ti.i64, (nz, rows, lev_cols))
+    mp_n = ti.ndarray(ti.f32, (nz, rows, width))
+    mr_n = ti.ndarray(ti.f32, (nz, rows, width))
+    outs = [ti.ndarray(ti.f32, (n_pairs, height, width)) for _ in range(3)]
+    qscale = quantum_scale(wr, frames, scale)
+    host_src = np.empty((len(order), src_rows, src_cols), np.float32)
+    for y0 in range(0, height, rows):
+        out_rows = min(height, y0 + rows) - y0
+        src_r, src_c = padded_rows_cols(y0, y0 + src_rows - 2 * pad, pad, height, width,
+                                        src_cols - 2 * pad)
+        for s, f in enumerate(order):
+            np.multiply(frames[f][np.ix_(src_r, src_c)], np.float32(scale), out=host_src[s],
+                        casting="unsafe")
+        src_n.from_numpy(host_src)
+        k["vertical_blur"](src_n, vert_n, zf_n, zl_n, taps_n, off_n, rad_n, n_planes,
+                           lev_rows, vert_blocks, plan.r_max)
+        k["horizontal_blur"](vert_n, lev_n, zl_n, taps_n, off_n, rad_n, n_planes,
+                             lev_rows, lev_blocks, pad - wr)
+        for index, p in enumerate(plan.pairs):
+            k["vertical_sums"](lev_n, vsp_n, vsr_n, plane_of[p.i], plane_of[p.j], p.n_neg,
+                               plane_of[p.j], plane_of[p.i], p.n_pos, out_rows, lev_blocks,
+                               wr, qscale)
+            k["horizontal_sums"](vsp_n, vsr_n, mp_n, mr_n, p.n_neg + p.n_pos, out_rows,
+                                 width, wr, qscale)
+            k["search"](mp_n, mr_n, var_n, idt_n, kt_n, len(ktable), inv_cell, p.n_neg,
+                        p.n_pos, p.alpha, p.beta, plan.points, p.search_levels,
+                        plan.noise_floor, plan.noise_var, min(p.inv_span2, 3e38),
+                        float(plan.area), out_rows, width, *outs, index, y0)
+    return outs
 
 
 def describe(device: str | None = None, threads: int | None = None) -> dict[str, Any]:
