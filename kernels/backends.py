@@ -1,11 +1,11 @@
 """The backend registry: one place that turns a name into a backend.
 
 A backend is a name (``numpy``, ``taichi``, ``opencl``), optionally a device and a CPU thread
-cap. Each operation (``search_stack``, ``depth_stack``, …) is a function in one module per backend, listed in
-``OPERATIONS``; modules are imported lazily, so a missing package only matters when its backend
-is asked for, and the error then says what to install. Every backend's operation takes the same
-arguments as the NumPy reference and must return the same answer within the tolerances the
-parity tests state.
+cap. Each operation (``search_stack``, ``depth_stack``, …) is a function in one module per
+backend, listed in ``OPERATIONS``; modules are imported lazily, so a missing package only
+matters when its backend is asked for, and the error then says what to install. Every
+backend's operation takes the same arguments as the NumPy reference and must return the same
+answer within the tolerances the parity tests state.
 
 Device and thread settings reach a module through keyword arguments ``device=`` and
 ``threads=``; process-wide start-up (Taichi, OpenCL contexts, caches) lives in

@@ -1,9 +1,16 @@
-"""The Δσ search of :mod:`kernels.geometric.reference` in OpenCL (PyOpenCL; PoCL on the CPU by default).
+"""The geometric method of :mod:`kernels.geometric.reference` in OpenCL (PyOpenCL; PoCL on the
+CPU by default).
 
-Same arguments and answer as :func:`kernels.geometric.reference.search_stack`; the sources are in
-``kernels/geometric.cl`` and the strip layout in :mod:`kernels.geometric.plan`. Per strip of output
-rows, one launch computes every frame's bank levels (each frame once, whichever pairs read it),
-then one launch per pair forms the windowed moments in local memory and runs the search.
+``depth_stack`` and ``search_stack`` take the same arguments and give the same answer as the
+reference's; the sources are in ``geometric.cl`` beside this module and the strip layout in
+:mod:`kernels.geometric.plan`. Per strip of rows, one launch pads the rows of every frame from
+the raw frames (any of ``uint8``, ``uint16``, ``float32``, read in place on CPU devices), one
+launch per frame computes its bank levels (each frame once, whichever pairs read it), one
+launch per pair forms the windowed moments in local memory and runs the search into a ring of
+centred results, and one launch selects the shifted windows, applies Eq. 29 and fuses the
+pairs of the rows whose shifted windows are all searched. The host only enqueues: nothing
+blocks until the results are read, and on CPU devices the kernels write into the returned
+arrays.
 
 Device: ``None``/``"cpu"`` (PoCL), ``"gpu"``, ``"P:D"`` or part of a device name
 (:func:`kernels.runtime.opencl_context`). ``threads`` caps PoCL's CPU threads.
@@ -300,7 +307,7 @@ class _Strips:
         cl, queue, plan, dev = self.cl, self.queue, self.plan, self.dev
         self._buffers()
         self._programs()
-        vw, ls, wr = dev.vw, self.ls, plan.window_radius
+        vw, ls = dev.vw, self.ls
         order = self.planes.order
         nz = plan.max_sides
         nz_local = cl.LocalMemory(8 * nz * self.nvec * vw)  # int64 vertical window sums

@@ -1,6 +1,8 @@
-"""The Δσ search of :mod:`kernels.geometric.reference` in Taichi (``ti.cpu`` by default; CUDA or Vulkan).
+"""The geometric method of :mod:`kernels.geometric.reference` in Taichi (``ti.cpu`` by default;
+CUDA or Vulkan).
 
-Same arguments and answer as :func:`kernels.geometric.reference.search_stack`, organised as
+``depth_stack`` and ``search_stack`` take the same arguments and give the same answer as the
+reference's. The search is organised as
 :mod:`kernels.geometric.plan` describes: per strip of output rows, every frame's bank levels once
 (vertical then horizontal pass), then per pair the windowed moments ``P``, ``R`` (vertical
 running sums, horizontal sums) and the search. Loops over columns run in blocks of
@@ -9,7 +11,8 @@ running sums, horizontal sums) and the search. Loops over columns run in blocks 
 The search per pixel follows the reference, with the shortcuts that do not change its answer:
 the ends of a level's grid are the previous level's neighbours of its minimum (their Φ is known),
 and where a level's interval lies within two bank intervals the moments are read once for the
-level instead of once per candidate.
+level instead of once per candidate. The window selection, Eq. 29 and the fusion are two more
+kernels (``select_pairs``, ``fuse``) over the search's results.
 
 Device: ``None``/``"cpu"``, ``"cuda"`` or ``"vulkan"``; a missing GPU raises
 :class:`kernels.runtime.BackendUnavailable` (no silent fallback). Every launch holds
