@@ -127,7 +127,7 @@ typedef long16 longv;
 // of BW) of BR level rows of one z: the vertical pass over its columns plus the horizontal
 // halo goes to local memory (the BR rows share the loads of their column, and give BR
 // independent FMA chains), then the horizontal pass; stored in the blocked layout above.
-#define BR 4
+// BR: level rows per work-item (set by the host, plan BANK_ROWS): BR independent FMA chains.
 __kernel void bank_levels(
     __global const float *src, const int src_rows, const int src_stride,
     const int pad,
@@ -150,42 +150,38 @@ __kernel void bank_levels(
 
     for (int m = lid; m < nvec; m += ls) {
         __global const float *col = s + m * VW - rk * src_stride;
-        floatv a0 = 0.0f, a1 = 0.0f, a2 = 0.0f, a3 = 0.0f;
-        floatv x0v = GLOAD(col), x1v = GLOAD(col + src_stride), x2v = GLOAD(col + 2 * src_stride);
+        floatv acc[BR], win[BR];
+        for (int i = 0; i < BR; ++i)
+            acc[i] = 0.0f;
+        for (int i = 0; i < BR - 1; ++i)
+            win[i] = GLOAD(col + i * src_stride);
         for (int t = 0; t <= 2 * rk; ++t) {
-            const floatv x3v = GLOAD(col + (t + 3) * src_stride);
+            win[BR - 1] = GLOAD(col + (t + BR - 1) * src_stride);
             const float w = g[t - rk];
-            a0 += w * x0v;
-            a1 += w * x1v;
-            a2 += w * x2v;
-            a3 += w * x3v;
-            x0v = x1v;
-            x1v = x2v;
-            x2v = x3v;
+            for (int i = 0; i < BR; ++i)
+                acc[i] += w * win[i];
+            for (int i = 0; i < BR - 1; ++i)
+                win[i] = win[i + 1];
         }
-        LSTORE(vloc + m * VW, a0);
-        LSTORE(vloc + vrow + m * VW, a1);
-        LSTORE(vloc + 2 * vrow + m * VW, a2);
-        LSTORE(vloc + 3 * vrow + m * VW, a3);
+        for (int i = 0; i < BR; ++i)
+            LSTORE(vloc + i * vrow + m * VW, acc[i]);
     }
     barrier(CLK_LOCAL_MEM_FENCE);
-    floatv a0 = 0.0f, a1 = 0.0f, a2 = 0.0f, a3 = 0.0f;
+    floatv acc[BR];
+    for (int i = 0; i < BR; ++i)
+        acc[i] = 0.0f;
     __local const float *v = vloc + lid * VW;
     for (int t = 0; t <= 2 * rk; ++t) {
         const float w = g[t - rk];
-        a0 += w * LLOAD(v + t);
-        a1 += w * LLOAD(v + vrow + t);
-        a2 += w * LLOAD(v + 2 * vrow + t);
-        a3 += w * LLOAD(v + 3 * vrow + t);
+        for (int i = 0; i < BR; ++i)
+            acc[i] += w * LLOAD(v + i * vrow + t);
     }
     const int c = x0 + lid * VW, slot = z_frame[z], nl = slot_levels[slot];
     const size_t row_step = (size_t)nl * BW;
     __global float *out = lev + slot_base[slot] + ((size_t)(c / BW) * lev_rows + r) * row_step
                           + (size_t)k * BW + c % BW;
-    GSTORE(out, a0);
-    GSTORE(out + row_step, a1);
-    GSTORE(out + 2 * row_step, a2);
-    GSTORE(out + 3 * row_step, a3);
+    for (int i = 0; i < BR; ++i)
+        GSTORE(out + i * row_step, acc[i]);
 }
 
 // ---------------------------------------------------------------------------------------

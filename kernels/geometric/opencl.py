@@ -55,7 +55,7 @@ PAIR_LS = (64, 32, 16)  # pair_search output columns per work-group, largest fir
 # Floats per work-item; None: the device's (CPU: its native SIMD width, GPU: 1). Tests set it
 # to run the GPU's code path (1) or another CPU's (4, 8) on this machine.
 VECTOR_WIDTH: int | None = None
-BANK_ROWS = 4  # level rows per bank_levels work-item (BR in geometric.cl)
+BANK_ROWS = 8  # level rows per bank_levels work-item (BR in geometric.cl)
 
 
 @functools.cache
@@ -289,7 +289,7 @@ class _Strips:
     def _programs(self) -> None:
         plan, vw, wr = self.plan, self.dev.vw, self.plan.window_radius
         common = (f"-DWR={wr}", f"-DNPTS={plan.points}", f"-DVW={vw}", f"-DLS={self.ls}",
-                  f"-DBW={vw if self.dev.is_cpu else self.ls}",
+                  f"-DBW={vw if self.dev.is_cpu else self.ls}", f"-DBR={BANK_ROWS}",
                   f"-DQSCALE={quantum_scale(wr, self.frames, self.scale):.1f}f",
                   f"-DRAW_T={RAW_TYPES[self.frames.dtype]}", f"-DNP={len(plan.pairs)}",
                   f"-DSHIFT={int(self.shift > 0)}", f"-DFUSE={int(self.fusion is not None)}",
