@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import time
 from datetime import UTC, datetime
 from pathlib import Path
@@ -23,28 +22,22 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
-from pipeline.config import load_pipeline_config, merge
-from pipeline.simulate.focus_stack import SimulationSpec, simulate
+from benchmarks.common import ground_truth, machine_info, machine_line, rendered_store
+from kernels import BackendSpec, get_backend
+from pipeline.config import PipelineConfig, load_config, with_overrides
+from pipeline.simulate.focus_stack import SimulationSpec
 from pipeline.stages.depth import run_depth
 from pipeline.stages.evaluate import depth_metrics
-from pipeline.store.ingest import ingest
 from pipeline.store.layout import open_store
 
 ROOT = Path(__file__).resolve().parents[1]
-CACHE = ROOT / "datasets" / "generated" / "accuracy"
 SCENES = [(scene, texture) for scene in ("gradient", "staircase", "dome")
           for texture in ("gravel", "grass", "brick")]
 
 
 def scene_store(scene: str, texture: str, seed: int = 0) -> tuple[Path, np.ndarray]:
-    name = f"{scene}-{texture}-{seed}"
-    dump, store = CACHE / name, CACHE / f"{name}.zarr"
-    if not (dump / "ground_truth_depth.npy").exists():
-        simulate(SimulationSpec(scene=scene, texture=texture, seed=seed), dump,
-                 overwrite=True, quiet=True)
-    if not store.exists():
-        ingest(dump, store, quiet=True)
-    return store, np.load(dump / "ground_truth_depth.npy")
+    dump, store = rendered_store(SimulationSpec(scene=scene, texture=texture, seed=seed))
+    return store, ground_truth(dump)
 
 
 def step_band(truth: np.ndarray, width: int = 6) -> np.ndarray:
@@ -56,7 +49,7 @@ def step_band(truth: np.ndarray, width: int = 6) -> np.ndarray:
     return ndimage.binary_dilation(jump, iterations=width) if jump.any() else jump
 
 
-def evaluate(store: Path, truth: np.ndarray, config: dict) -> dict:
+def evaluate(store: Path, truth: np.ndarray, config: PipelineConfig) -> dict:
     start = time.perf_counter()
     run_depth(store, config, quiet=True)
     seconds = time.perf_counter() - start
@@ -77,15 +70,11 @@ def main() -> None:
     ap.add_argument("--backend", default="auto", help="numpy | taichi | opencl | auto")
     ap.add_argument("--table2", action="store_true", help="also the K sweep of Table 2")
     ap.add_argument("--set", action="append", default=[], help="SECTION.KEY=VALUE")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "ACCURACY.md"))
+    ap.add_argument("--out", default="benchmarks/ACCURACY.md")
     args = ap.parse_args()
-    from kernels import get_backend
-
-    args.backend = get_backend(args.backend).name  # the header names what ran
-    from pipeline.cli.options import parse_set
-
-    config = load_pipeline_config(overrides=merge(
-        {"depth": {"method": args.method, "backend": args.backend}}, parse_set(tuple(args.set))))
+    args.backend = get_backend(BackendSpec(args.backend)).name  # the header names what ran
+    config = load_config(None, args.set, {"depth": {"method": args.method,
+                                                    "backend": args.backend}})
     rows = []
     for scene, texture in SCENES:
         store, truth = scene_store(scene, texture)
@@ -95,7 +84,7 @@ def main() -> None:
 
     lines = [
         f"# Accuracy: `--method {args.method}` ({args.backend} backend)", "",
-        f"{datetime.now(UTC).date()} · {platform.machine()} · rendered 640×480 stacks, "
+        f"{datetime.now(UTC).date()} · {machine_line(machine_info())} · rendered 640×480 stacks, "
         "13 frames, demo optics (0-8 px of blur over the working range), shot noise "
         "(30 000 e⁻ full well) + read noise 0.4 % of full scale; the scene spans 90 % of the "
         "working range (0.342 mm). RMS is Eq. 39 over the pixels with an estimate.", "",
@@ -114,7 +103,7 @@ def main() -> None:
                   "| K | pairs | RMS (µm) | RMS (% of range) | valid | time (s) |",
                   "| ---: | ---: | ---: | ---: | ---: | ---: |"]
         for k in range(1, 13):
-            m = evaluate(store, truth, merge(config, {"depth": {"k": k}}))
+            m = evaluate(store, truth, with_overrides(config, {"depth": {"k": k}}))
             print(json.dumps({"k": k, **m}), flush=True)
             lines.append(f"| {k} | {13 - k} | {1000 * m['rms']:.2f} | "
                          f"{100 * m['rms_of_range']:.2f} | {m['valid_fraction']:.3f} | "

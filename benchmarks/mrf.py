@@ -18,8 +18,6 @@ Timings are wall-clock on whatever machine runs it; the results record the machi
 from __future__ import annotations
 
 import json
-import os
-import platform
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -27,12 +25,12 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks import common
 from benchmarks.step_sharpness import step_sharpness
-from pipeline.config import load_pipeline_config
-from pipeline.simulate.focus_stack import SimulationSpec, simulate
+from pipeline.config import PipelineConfig, load_pipeline_config
+from pipeline.simulate.focus_stack import SimulationSpec
 from pipeline.stages.depth import run_depth
 from pipeline.stages.evaluate import depth_metrics
-from pipeline.store.ingest import ingest
 from pipeline.store.layout import open_store
 
 SCENES = ("gradient", "staircase", "dome")
@@ -44,17 +42,11 @@ PAPER_TABLE_1 = {"geometric": {"rms": 3.3318, "seconds": 53.93},
 def rendered_store(root: Path, scene: str, texture: str, width: int, height: int,
                    frames: int, seed: int = 0) -> tuple[Path, Path]:
     """A rendered dump and its store under ``root``, made once and reused."""
-    name = f"{scene}_{texture}_{width}x{height}_{frames}"
-    dump, store = root / name, root / f"{name}.zarr"
-    if not (dump / "ground_truth_depth.npy").exists():
-        simulate(SimulationSpec(scene=scene, texture=texture, width=width, height=height,
-                                frames=frames, seed=seed), dump, overwrite=True, quiet=True)
-    if not store.exists():
-        ingest(dump, store, overwrite=True, quiet=True)
-    return dump, store
+    return common.rendered_store(SimulationSpec(scene=scene, texture=texture, width=width,
+                                                height=height, frames=frames, seed=seed), root)
 
 
-def _run(store: Path, dump: Path, config: dict[str, Any]) -> dict[str, Any]:
+def _run(store: Path, dump: Path, config: PipelineConfig) -> dict[str, Any]:
     start = time.perf_counter()
     run_depth(store, config, quiet=True)
     seconds = time.perf_counter() - start
@@ -104,14 +96,14 @@ def backend_times(root: Path, scene: str = "staircase", texture: str = "gravel",
                   size: tuple[int, int] = (640, 480), frames: int = 13) -> list[dict[str, Any]]:
     """Both methods on each backend that starts here; MRF times also as a multiple of the
     geometric method's on the same backend."""
-    from kernels import get_backend
+    from kernels import BackendSpec, get_backend
     from kernels.runtime import BackendUnavailable
 
     dump, store = rendered_store(root, scene, texture, *size, frames)
     rows = []
     for backend in backends:
         try:
-            get_backend(backend).operation("mrf_solve")
+            get_backend(BackendSpec(backend)).operation("mrf_solve")
         except BackendUnavailable as e:
             rows.append({"method": "mrf", "backend": backend, "unavailable": str(e)})
             continue
@@ -145,20 +137,19 @@ def energy_traces(root: Path, scene: str = "staircase", texture: str = "gravel",
                   pair: int = 3, backend: str = "numpy",
                   size: tuple[int, int] = (640, 480), frames: int = 13) -> dict[str, Any]:
     """Energy after every sweep of each optimiser on one pair (finest level for the pyramid)."""
-    from kernels import get_backend
+    from kernels import BackendSpec, get_backend
     from kernels.geometric.reference import _levels_needed
     from kernels.mrf import reference as m
     from kernels.scale_space import blur_levels
     from pipeline.methods.base import StackContext
     from pipeline.methods.mrf import MRFMethod
-    from pipeline.store.layout import dfd_attrs
+    from pipeline.store.layout import stack_manifest
 
     dump, store = rendered_store(root, scene, texture, *size, frames)
     group = open_store(store)
-    meta = dfd_attrs(group)
     config = load_pipeline_config(overrides={"depth": {"method": "mrf"}})
-    plan = MRFMethod().plan(StackContext(group["frames"], meta["manifest"], meta["depth_unit"]),
-                            config)
+    plan = MRFMethod().plan(StackContext(group["frames"], stack_manifest(group)), config,
+                            BackendSpec(backend))
     tile = plan.compute
     stack = np.asarray(group["frames"][...], np.float32) * np.float32(tile.scale)
     pair = min(pair, len(tile.pairs) - 1)
@@ -167,7 +158,7 @@ def energy_traces(root: Path, scene: str = "staircase", texture: str = "gravel",
     lev = {f: blur_levels(stack[f], tile.bank, need[f], "opencv") for f in (i, j)}
     model, *_ = m.pair_model(lev[i], lev[j], stack[i], stack[j], interval, tile.bank,
                              tile.params, tile.noise_sigma, tile.contrast)
-    solver = get_backend(backend).mrf_solve
+    solver = get_backend(BackendSpec(backend)).mrf_solve
     out: dict[str, Any] = {"scene": scene, "texture": texture, "pair": [i, j],
                            "shape": list(model.shape), "levels": model.levels,
                            "backend": backend, "runs": {}}
@@ -232,11 +223,6 @@ def plot_energy(traces: dict[str, Any], out: Path) -> None:
     tmp.replace(out)
 
 
-def machine() -> dict[str, Any]:
-    return {"platform": platform.platform(), "python": platform.python_version(),
-            "cpus": os.cpu_count(), "load_average": list(os.getloadavg())}
-
-
 def bench_mrf(
     out_dir: Path = Path("benchmarks"),
     data_dir: Path = Path("datasets/generated/bench_mrf"),
@@ -256,11 +242,11 @@ def bench_mrf(
     slower, on the ``sa_textures`` only. ``backend`` (``auto``: what ``dfd depth`` picks) runs
     both methods of the comparison; ``backends`` are timed on one stack.
     """
-    from kernels import get_backend
+    from kernels import BackendSpec, get_backend
 
-    backend = get_backend(backend).name
-    energy_backend = get_backend(energy_backend).name
-    backends = tuple(get_backend(b).name if b == "auto" else b for b in backends)
+    backend = get_backend(BackendSpec(backend)).name
+    energy_backend = get_backend(BackendSpec(energy_backend)).name
+    backends = tuple(get_backend(BackendSpec(b)).name if b == "auto" else b for b in backends)
     out_dir.mkdir(parents=True, exist_ok=True)
     data_dir.mkdir(parents=True, exist_ok=True)
     traces = energy_traces(data_dir, backend=energy_backend, size=size, frames=frames)
@@ -276,7 +262,7 @@ def bench_mrf(
     for row in rows:
         for key in [k for k in row if k.startswith("mrf_")]:
             row[key]["time_ratio"] = row[key]["seconds"] / row["geometric"]["seconds"]
-    result = {"machine": machine(), "paper_table_1": PAPER_TABLE_1, "methods": rows,
+    result = {"machine": common.machine_info(), "paper_table_1": PAPER_TABLE_1, "methods": rows,
               "backends": backend_times(data_dir, backends=backends, size=size, frames=frames),
               "energy": traces}
     if write:
@@ -296,9 +282,9 @@ def _num(x: float | None, fmt: str, scale: float = 1.0) -> str:
 def markdown(result: dict[str, Any]) -> str:
     """The results as the README's tables."""
     m = result["machine"]
-    lines = ["# MRF method benchmark (`pipeline/bench_mrf.py`)", "",
-             f"Machine: {m['platform']}, {m['cpus']} CPUs, load average at the end "
-             f"{m['load_average'][0]:.1f} (times are wall-clock). Methods compared on the "
+    lines = ["# MRF method benchmark (`benchmarks/mrf.py`)", "",
+             f"Machine: {common.machine_line(m)} (at the end; times are wall-clock). "
+             "Methods compared on the "
              f"`{result['methods'][0]['backend']}` backend, one after the other in one process.",
              "",
              "| scene | texture | geometric RMS (µm) / valid / s | MRF ICM RMS / valid / s (×) "

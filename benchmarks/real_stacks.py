@@ -13,23 +13,21 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import time
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from benchmarks.common import machine_info, rendered_dump
 from pipeline.config import load_pipeline_config
-from pipeline.simulate.focus_stack import SimulationSpec, simulate
+from pipeline.simulate.focus_stack import SimulationSpec
 from pipeline.stages.depth import run_depth
 from pipeline.stages.evaluate import depth_metrics
 from pipeline.store.ingest import ingest
 from pipeline.store.layout import open_store
 
 ROOT = Path(__file__).resolve().parents[1]
-CACHE = ROOT / "datasets" / "generated" / "real-stacks"
 RESULTS = ROOT / "benchmarks" / "results"
 
 # 41-frame stage sweeps with no blur slope in the manifest (uncalibrated), 640 × 480
@@ -37,26 +35,8 @@ UNCALIBRATED = [("gradient", "gravel"), ("dome", "gravel"), ("waves", "gravel"),
                 ("staircase", "gravel"), ("gradient", "grass"), ("waves", "grass")]
 
 
-def machine() -> dict[str, Any]:
-    import os
-
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
-    return {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-            "python": platform.python_version(), "load_1min": load}
-
-
-def rendered(name: str, spec: SimulationSpec) -> Path:
-    """The dump of ``spec``, rendered once and reused while the spec is unchanged."""
-    out = CACHE / name
-    truth = out / "ground_truth.json"
-    if truth.exists() and json.loads(truth.read_text())["spec"] == json.loads(
-            json.dumps(asdict(spec))):
-        return out
-    simulate(spec, out, overwrite=True, quiet=True)
-    return out
-
-
 def stored(dump: Path) -> Path:
+    """A fresh store of ``dump`` (no arrays left from an earlier run)."""
     store = dump.parent / f"{dump.name}.zarr"
     ingest(dump, store, overwrite=True, quiet=True)
     return store
@@ -89,7 +69,7 @@ def run_uncalibrated(args: argparse.Namespace) -> dict[str, Any]:
         if todo:
             spec = SimulationSpec(scene=scene, texture=texture, width=640, height=480,
                                   frames=41, sweep="stage", blur_slope=0.5, seed=1)
-            dump = rendered(f"stage41-{scene}-{texture}", spec)
+            dump = rendered_dump(spec)
             truth = np.load(dump / "ground_truth_depth.npy")
             store = stored(dump)
         for method in todo:
@@ -121,7 +101,7 @@ def run_uncalibrated(args: argparse.Namespace) -> dict[str, Any]:
                 row[method].update(blur_slope=params["blur_slope"]["blur_slope"], k=params["k"])
         rows.append(row)
         print(json.dumps(row), flush=True)
-    result = {"benchmark": "uncalibrated", "machine": machine(), "true_blur_slope": 0.5,
+    result = {"benchmark": "uncalibrated", "machine": machine_info(), "true_blur_slope": 0.5,
               "frames": 41, "size": [640, 480], "rows": rows}
     lines = ["| scene / texture | argmax-Laplacian: all / where DFF is valid | "
              "DFF (ours, default) | geometric, K = 3, c self-calibrated |",
@@ -182,7 +162,7 @@ def run_aif(args: argparse.Namespace) -> dict[str, Any]:
             scene, texture = name.split("-")[1:]
             spec = SimulationSpec(scene=scene, texture=texture, width=640, height=480,
                                   frames=41, sweep="stage", blur_slope=0.5, seed=1)
-        dump = rendered(name, spec)
+        dump = rendered_dump(spec)
         store = stored(dump)
         truth = np.load(dump / "ground_truth_aif.npy")
         config = load_pipeline_config()
@@ -210,7 +190,8 @@ def run_aif(args: argparse.Namespace) -> dict[str, Any]:
         cells = [(f"**{r[m]['psnr']:.2f} dB**" if m == best else f"{r[m]['psnr']:.2f} dB")
                  + f" / {r[m]['ssim']:.4f}" for m in ("sr", "pick", "argmax")]
         lines.append(f"| {label} | {cells[0]} | {cells[1]} | {cells[2]} |")
-    return {"benchmark": "aif", "machine": machine(), "rows": rows, "markdown": "\n".join(lines)}
+    return {"benchmark": "aif", "machine": machine_info(), "rows": rows,
+            "markdown": "\n".join(lines)}
 
 
 REGISTRATION = [
@@ -239,7 +220,7 @@ def run_registration(args: argparse.Namespace) -> dict[str, Any]:
 
     rows = []
     for name, spec in REGISTRATION:
-        dump = rendered(name, spec)
+        dump = rendered_dump(spec)
         truth = json.loads((dump / "ground_truth.json").read_text())
         frames = np.asarray(open_store(stored(dump))["frames"][...]).astype(np.float32)
         n, h, w = frames.shape
@@ -265,7 +246,7 @@ def run_registration(args: argparse.Namespace) -> dict[str, Any]:
     for r in rows:
         lines.append(f"| {r['scene']} / {r['texture']} | {r['frames']} | {r['blur_slope']} | "
                      f"{r['motion_px']:.1f} | {r['rms_px']:.3f} px | {r['max_px']:.3f} px |")
-    return {"benchmark": "registration", "machine": machine(), "rows": rows,
+    return {"benchmark": "registration", "machine": machine_info(), "rows": rows,
             "markdown": "\n".join(lines)}
 
 
@@ -298,7 +279,7 @@ def run_speed(args: argparse.Namespace) -> dict[str, Any]:
     from pipeline.stages.aif import run_aif as fuse
     from pipeline.stages.register import run_register
 
-    dump = rendered("speed41-400", SPEED_SPEC)
+    dump = rendered_dump(SPEED_SPEC)
     store = stored(dump)
     frames = np.asarray(open_store(store)["frames"][...]).astype(np.float32) / 65535.0
     n = len(frames)
@@ -351,7 +332,7 @@ def run_speed(args: argparse.Namespace) -> dict[str, Any]:
         t = time.perf_counter()
         subprocess.run([dfd, *cmd, "-q", str(store)], check=True)
         commands[cmd[0]] = time.perf_counter() - t
-    result = {"benchmark": "speed", "machine": machine(), "stack": [n, 400, 400],
+    result = {"benchmark": "speed", "machine": machine_info(), "stack": [n, 400, 400],
               "kernels_best_of": reps,
               "kernels": {"register": t_reg, "depth_dff": t_depth, "aif_sr": t_sr,
                           "aif_pick": t_pick},

@@ -15,7 +15,6 @@ Writes benchmarks/SCALING.md.
 from __future__ import annotations
 
 import argparse
-import platform
 import shutil
 import time
 from datetime import UTC, datetime
@@ -23,14 +22,16 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.config import load_pipeline_config, merge
+from benchmarks.common import machine_info, machine_line
+from kernels import get_backend
+from pipeline.config import load_pipeline_config, with_overrides
 from pipeline.methods import get_method
 from pipeline.methods.base import StackContext
 from pipeline.scheduling.schedulers import available_cores
 from pipeline.simulate.focus_stack import SimulationSpec, simulate
 from pipeline.stages.depth import run_depth
 from pipeline.store.ingest import ingest
-from pipeline.store.layout import dfd_attrs, open_store
+from pipeline.store.layout import open_store, stack_manifest
 
 ROOT = Path(__file__).resolve().parents[1]
 WORK = ROOT / "datasets" / "generated" / "scaling"
@@ -71,16 +72,16 @@ def main() -> None:
     group = open_store(store)
     frames = np.asarray(group["frames"][...])
     cores = available_cores()
-    config = merge(base, {"depth": {"threads": cores}})
-    plan = get_method("geometric").plan(
-        StackContext(group["frames"], dfd_attrs(group)["manifest"], "mm"), config)
+    backend = get_backend(base.depth.backend_spec()).spec.with_threads(cores)
+    plan = get_method("geometric").plan(StackContext(group["frames"], stack_manifest(group)),
+                                        base, backend)
     inner = (slice(0, n), slice(0, n))
     plan.compute(frames[:, :64, :64], (slice(0, 64), slice(0, 64)))  # warm-up / compile
     t_mem = _best(lambda: plan.compute(frames, inner), args.repeats)
 
     def chunked(tile: int, scheduler: str, workers: int) -> float:
         st = store_for(tile)
-        cfg = merge(base, {"schedule": {"scheduler": scheduler, "workers": workers}})
+        cfg = with_overrides(base, {"schedule": {"scheduler": scheduler, "workers": workers}})
 
         def once() -> None:
             shutil.rmtree(st / "depth", ignore_errors=True)
@@ -98,7 +99,7 @@ def main() -> None:
     best_chunked = min(t for name, _, _, t in rows[1:])
     lines = [
         "# Chunked execution against the in-memory kernel", "",
-        f"{datetime.now(UTC).date()} · {platform.machine()} · {cores} cores · backend "
+        f"{datetime.now(UTC).date()} · {machine_line(machine_info())} · backend "
         f"`{args.backend}` · stack 13 × {n} × {n} uint16, `geometric`, best of "
         f"{args.repeats}. Kernel threads per call = cores / workers.", "",
         "| run | workers | tile | time (s) | Mpixel/s | vs in memory |",

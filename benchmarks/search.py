@@ -37,19 +37,30 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tifffile
 
 from benchmarks import baseline_opencv
-from kernels.backends import AUTO_ORDER, BACKENDS, get_backend
-from kernels.fusion import fuse_pair_depths
+from benchmarks.common import (
+    ground_truth,
+    load_average,
+    machine_info,
+    machine_line,
+    rendered_dump,
+    spec_key,
+)
+from kernels.backends import AUTO_ORDER, BACKENDS, BackendSpec, get_backend
 from kernels.geometric.plan import StackPlan, plan_stack
-from kernels.geometric.reference import GeometricParams, default_k, k_pairs
+from kernels.geometric.reference import GeometricParams
 from kernels.geometric.reference import search_stack as reference_search
 from kernels.noise import stack_noise_sigma
-from kernels.optics import Sweep, max_abs_delta_sigma, signed_sqrt
+from kernels.optics import Sweep, signed_sqrt
 from kernels.runtime import BackendUnavailable, cache_dir
 from kernels.scale_space import BlurBank
 from pipeline.config import load_pipeline_config
-from pipeline.methods.geometric import bank_covering, geometric_params
+from pipeline.config.sections import FusionConfig
+from pipeline.methods.pairs import PairPlan, fuse_pairs
+from pipeline.simulate.focus_stack import SimulationSpec
+from pipeline.store.manifest import FocusSweep, parse_manifest
 
 RESULTS = Path("benchmarks") / "RESULTS.md"  # relative to where `dfd bench` runs
 DEFAULT_SIZES = ((640, 480), (2048, 2048))
@@ -62,22 +73,33 @@ Log = Callable[[str], None]
 
 @dataclass
 class Stack:
-    """A rendered stack and everything the search needs."""
+    """A rendered stack and everything the search needs, planned as ``dfd depth`` plans it."""
 
     frames: np.ndarray  # (N, H, W) float32 in [0, 1]
     truth: np.ndarray  # (H, W) ground-truth depth
     sweep: Sweep
-    depth_range: tuple[float, float]
-    pairs: list[tuple[int, int]]
-    intervals: list[tuple[float, float]]
+    pair_plan: PairPlan
     bank: BlurBank
     params: GeometricParams
+    fusion: FusionConfig
     noise: float
     label: str = ""
     plan: StackPlan = field(init=False)
 
     def __post_init__(self) -> None:
         self.plan = plan_stack(self.pairs, self.intervals, self.bank, self.params, self.noise)
+
+    @property
+    def pairs(self) -> list[tuple[int, int]]:
+        return list(self.pair_plan.pairs)
+
+    @property
+    def intervals(self) -> list[tuple[float, float]]:
+        return list(self.pair_plan.intervals)
+
+    @property
+    def depth_range(self) -> tuple[float, float]:
+        return self.pair_plan.depth_range
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -88,8 +110,8 @@ class Stack:
         y0, x0 = max(0, (h - side) // 2), max(0, (w - side) // 2)
         win = (slice(y0, y0 + side), slice(x0, x0 + side))
         return Stack(self.frames[(slice(None),) + win], self.truth[win], self.sweep,
-                     self.depth_range, self.pairs, self.intervals, self.bank, self.params,
-                     self.noise, f"{self.label} crop {side}")
+                     self.pair_plan, self.bank, self.params, self.fusion, self.noise,
+                     f"{self.label} crop {side}")
 
     def true_delta_sigma(self) -> np.ndarray:
         """``(P, H, W)`` Δσ of the ground truth: ``Δσ|Δσ| = σ_i² − σ_j²``."""
@@ -98,50 +120,24 @@ class Stack:
                          for i, j in self.pairs]).astype(np.float32)
 
     def fused_depth(self, delta_sigma: np.ndarray, confidence: np.ndarray) -> np.ndarray:
-        """K-pair fusion (kernels/fusion.py), as the geometric method does it."""
-        depths = np.stack([self.sweep.depth_from_delta_sigma(delta_sigma[p], i, j)
-                           for p, (i, j) in enumerate(self.pairs)]).astype(np.float32)
-        conf = np.where(np.isfinite(depths), confidence, 0).astype(np.float32)
-        return fuse_pair_depths(depths, conf, self.depth_range)[0]
+        """Eq. 29 per pair and K-pair fusion, as the geometric method does them."""
+        return fuse_pairs(delta_sigma, confidence, self.sweep, self.pair_plan.pairs,
+                          self.depth_range, self.fusion)[2]
 
 
 def render_stack(width: int, height: int, log: Log) -> Stack:
-    """The default 13-frame gradient stack at this size (cached; quantised like the dumps)."""
-    from pipeline.simulate.focus_stack import (
-        SimulationSpec,
-        _scene_depths,
-        height_map,
-        load_texture,
-    )
-
+    """The default 13-frame gradient stack of ``dfd simulate`` at this size (rendered once)."""
     if max(width, height) > RENDER_MAX:
         return _tiled(render_stack(min(width, RENDER_MAX), min(height, RENDER_MAX), log),
                       width, height)
     spec = SimulationSpec(width=width, height=height)
-    key = f"gradient-gravel-{width}x{height}-{spec.frames}-seed{spec.seed}.npz"
-    path = cache_dir("bench") / key
-    rng = np.random.default_rng(spec.seed)
-    shape = (height, width)
-    depth, sweep, manifest = _scene_depths(spec, height_map(spec.scene, shape))
-    if path.is_file():
-        frames = np.load(path)["frames"]
-    else:
-        from kernels.render import defocus, sensor_noise
-
-        log(f"rendering the {width}x{height} gradient stack (cached in {path.parent})")
-        sharp = load_texture(spec.texture, shape, False)
-        full = float(np.iinfo(spec.dtype).max)
-        frames = np.empty((spec.frames,) + shape, spec.dtype)
-        for k in range(spec.frames):
-            img = sensor_noise(defocus(sharp, sweep.sigma(depth, k)), rng, spec.full_well,
-                               spec.read_noise)
-            frames[k] = np.clip(np.rint(img * full), 0, full).astype(spec.dtype)
-        tmp = path.with_suffix(".partial.npz")
-        np.savez(tmp, frames=frames)
-        tmp.replace(path)
-    frames = frames.astype(np.float32) / np.float32(np.iinfo(frames.dtype).max)
-    return _stack(frames, depth.astype(np.float32), sweep,
-                  tuple(manifest["depth_range_mm"]), f"{width}x{height}")
+    if not (cache_dir("renders") / spec_key(spec)).exists():
+        log(f"rendering the {width}x{height} gradient stack (cached in {cache_dir('renders')})")
+    dump = rendered_dump(spec)
+    manifest = parse_manifest(json.loads((dump / "acquisition.json").read_text()))
+    raw = np.stack([tifffile.imread(dump / name) for name in manifest.files])
+    frames = raw.astype(np.float32) / np.float32(np.iinfo(raw.dtype).max)
+    return _stack(frames, ground_truth(dump).astype(np.float32), manifest, f"{width}x{height}")
 
 
 def _tiled(stack: Stack, width: int, height: int) -> Stack:
@@ -151,8 +147,9 @@ def _tiled(stack: Stack, width: int, height: int) -> Stack:
     cols = _mirror(width, w)
     frames = stack.frames[:, rows][:, :, cols]
     truth = stack.truth[np.ix_(rows, cols)]
-    return _stack(frames, truth, stack.sweep, stack.depth_range,
-                  f"{width}x{height} (mirror-tiled {w}x{h} render)")
+    return Stack(frames, truth, stack.sweep, stack.pair_plan, stack.bank, stack.params,
+                 stack.fusion, stack_noise_sigma(frames),
+                 f"{width}x{height} (mirror-tiled {w}x{h} render)")
 
 
 def _mirror(n: int, size: int) -> np.ndarray:
@@ -162,19 +159,17 @@ def _mirror(n: int, size: int) -> np.ndarray:
 
 def search_summary(stack: Stack) -> dict[str, Any]:
     """The pairs and search parameters a stack is benchmarked with, for the report."""
-    return {"pairs": len(stack.pairs), "k": stack.pairs[0][1] - stack.pairs[0][0],
+    return {"pairs": len(stack.pairs), "k": stack.pair_plan.k,
             **dataclasses.asdict(stack.params)}
 
 
-def _stack(frames: np.ndarray, truth: np.ndarray, sweep: Sweep,
-           depth_range: tuple[float, float], label: str) -> Stack:
-    n = frames.shape[0]
-    pairs = k_pairs(n, default_k(n))
-    intervals = [sweep.search_interval(i, j, depth_range) for i, j in pairs]
-    geo = load_pipeline_config()["geometric"]  # what `dfd depth` runs by default
-    bank = bank_covering(max_abs_delta_sigma(sweep, pairs, depth_range), geo)
-    return Stack(frames, truth, sweep, depth_range, pairs, intervals, bank, geometric_params(geo),
-                 stack_noise_sigma(frames), label)
+def _stack(frames: np.ndarray, truth: np.ndarray, manifest: FocusSweep, label: str) -> Stack:
+    """The pairs, intervals, bank and parameters ``dfd depth`` would use by default."""
+    config = load_pipeline_config()
+    sweep = manifest.sweep()
+    pair_plan = PairPlan.of(manifest, config.depth, sweep)
+    return Stack(frames, truth, sweep, pair_plan, config.geometric.bank(pair_plan.reach),
+                 config.geometric.params(), config.fusion, stack_noise_sigma(frames), label)
 
 
 # ----------------------------------------------------------------------------- measurement
@@ -330,7 +325,7 @@ def run_bench(options: BenchOptions, log: Log) -> dict[str, Any]:
     backends, unavailable = {}, {}
     for name in names:
         try:
-            backend = get_backend(name, options.threads)
+            backend = get_backend(BackendSpec(name, threads=options.threads))
             report.setdefault("backends", {})[name] = backend.describe()
             backends[name] = backend
         except (BackendUnavailable, ImportError) as e:
@@ -365,7 +360,7 @@ def run_bench(options: BenchOptions, log: Log) -> dict[str, Any]:
             if name != "numpy":
                 log(f"cold and warm start-up of {name}")
                 report["startup"][name] = startup(name, options.threads)
-    report["load_average_end"] = _loadavg()
+    report["load_average_end"] = load_average()
     report["seconds"] = (datetime.now(UTC) - started).total_seconds()
     return report
 
@@ -505,10 +500,10 @@ def scaling(backend: Any, name: str, options: BenchOptions, log: Log) -> dict[st
 STARTUP_PROBE = """
 import json, time, numpy as np
 t0 = time.perf_counter()
-from kernels import get_backend
+from kernels import BackendSpec, get_backend
 from kernels.geometric.reference import GeometricParams
 from kernels.scale_space import BlurBank
-b = get_backend({name!r}, {threads!r})
+b = get_backend(BackendSpec({name!r}, threads={threads!r}))
 t1 = time.perf_counter()
 rng = np.random.default_rng(0)
 frames = rng.random((3, 64, 64)).astype(np.float32)
@@ -540,35 +535,6 @@ def startup(name: str, threads: int | None) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------------ reporting
 
-def machine_info() -> dict[str, Any]:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    info: dict[str, Any] = {"cpu": cpu, "logical_cores": os.cpu_count(),
-                            "platform": platform.platform(), "load_average_start": _loadavg()}
-    try:
-        import psutil
-
-        info["physical_cores"] = psutil.cpu_count(logical=False)
-        info["memory_gib"] = round(psutil.virtual_memory().total / 2**30, 1)
-    except ImportError:
-        pass
-    return info
-
-
-def _loadavg() -> list[float] | None:
-    try:
-        return [round(x, 2) for x in os.getloadavg()]
-    except OSError:
-        return None
-
-
 def versions() -> dict[str, str]:
     from importlib import metadata
 
@@ -597,9 +563,8 @@ def markdown(report: dict[str, Any]) -> str:
         "Written by `dfd bench` (`make bench`); numbers from the latest run. Do not edit by hand.",
         "",
         f"- date: {report['date']}",
-        f"- machine: {m['cpu']}, {m.get('physical_cores', '?')} cores "
-        f"({m['logical_cores']} logical), {m.get('memory_gib', '?')} GiB; {m['platform']}",
-        f"- load average at start / end: {m.get('load_average_start')} / "
+        f"- machine: {machine_line(m)}",
+        f"- load average at start / end: {m.get('load_average')} / "
         f"{report.get('load_average_end')} (a shared machine: wall times are noisy, CPU "
         "times steadier)",
         "- versions: " + ", ".join(f"{k} {v}" for k, v in report["versions"].items()),
@@ -615,7 +580,8 @@ def markdown(report: dict[str, Any]) -> str:
                  "(read + write, one thread); " + (
                      f"FMA rate {fma['gflops']:.0f} GFLOP/s (OpenCL, {fma['device']})"
                      if fma else "no OpenCL FMA rate"))
-    lines.append("- no GPU was available: no GPU numbers were measured.")
+    if not m.get("gpus"):
+        lines.append("- no GPU was available: no GPU numbers were measured.")
     sp = report["search"]
     windows = "shiftable windows" if sp["shiftable_windows"] else "centred windows"
     lines += ["", "Inputs: the 13-frame gradient stack of `dfd simulate` (gravel texture, demo "

@@ -3,6 +3,12 @@
 Backends are chosen by name in one place, :func:`kernels.backends.get_backend`.
 """
 
-from kernels.backends import BACKENDS, BackendUnavailable, available_backends, get_backend
+from kernels.backends import (
+    BACKENDS,
+    BackendSpec,
+    BackendUnavailable,
+    available_backends,
+    get_backend,
+)
 
-__all__ = ["BACKENDS", "BackendUnavailable", "available_backends", "get_backend"]
+__all__ = ["BACKENDS", "BackendSpec", "BackendUnavailable", "available_backends", "get_backend"]

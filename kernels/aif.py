@@ -61,7 +61,7 @@ class AifParams:
     atoms: int = 32
     sparsity: int = 2
     train_patches: int = 4000
-    train_iterations: int = 4
+    train_iterations: int = 6
     candidates: int = 4
     low_block: int = 1
     context: int = 9

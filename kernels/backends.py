@@ -1,7 +1,8 @@
-"""The backend registry: one place that turns a name into a backend.
+"""The backend registry: one place that turns a :class:`BackendSpec` into a backend.
 
 A backend is a name (``numpy``, ``taichi``, ``opencl``), optionally a device and a CPU thread
-cap. Each operation (``search_stack``, …) is a function in one module per backend, listed in
+cap: a :class:`BackendSpec`, parsed once by the pipeline and handed to every kernel call.
+Each operation (``search_stack``, …) is a function in one module per backend, listed in
 ``OPERATIONS``; modules are imported lazily, so a missing package only matters when its backend
 is asked for, and the error then says what to install. Every backend's operation takes the same
 arguments as the NumPy reference and must return the same answer within the tolerances the
@@ -17,6 +18,7 @@ from __future__ import annotations
 import functools
 import importlib
 from collections.abc import Callable
+from dataclasses import dataclass, replace
 from typing import Any
 
 from kernels.runtime import BackendUnavailable
@@ -46,11 +48,30 @@ AUTO_ORDER = ("opencl", "taichi", "numpy")
 SERIALISED = frozenset({"taichi", "opencl"})
 
 
-class Backend:
-    """A named backend bound to a device and thread cap; operations are looked up lazily."""
+@dataclass(frozen=True)
+class BackendSpec:
+    """Which backend runs a kernel: a name (or ``auto``), a device, and a CPU thread cap.
 
-    def __init__(self, name: str, threads: int | None, device: str | None) -> None:
-        self.name, self.threads, self.device = name, threads, device
+    ``device``: ``None`` is the backend's default (the CPU); OpenCL takes ``cpu``, ``gpu``,
+    ``P:D`` or part of a device name, Taichi ``cpu``, ``cuda``, ``vulkan`` or ``gpu``; NumPy
+    only the CPU. A device asked for and missing is :class:`BackendUnavailable`, never a
+    fallback.
+    """
+
+    name: str = "auto"
+    device: str | None = None
+    threads: int | None = None
+
+    def with_threads(self, threads: int | None) -> BackendSpec:
+        return replace(self, threads=threads)
+
+
+class Backend:
+    """A backend bound to a device and thread cap; operations are looked up lazily."""
+
+    def __init__(self, spec: BackendSpec) -> None:
+        self.spec = spec
+        self.name, self.threads, self.device = spec.name, spec.threads, spec.device
 
     @property
     def serialised(self) -> bool:
@@ -96,22 +117,38 @@ def _load(target: str) -> Callable[..., Any]:
     return getattr(module, func)
 
 
+CPU_DEVICES = (None, "cpu")
+
+
 @functools.cache
-def get_backend(name: str, threads: int | None = None, device: str | None = None) -> Backend:
-    """The backend called ``name`` (``auto``: the fastest that starts here), cached per process."""
-    if name == "auto":
+def get_backend(spec: BackendSpec) -> Backend:
+    """The backend ``spec`` names, cached per process.
+
+    ``auto`` is the first of :data:`AUTO_ORDER` that starts on ``spec.device`` (NumPy only
+    when the device is the CPU); the backend returned carries the concrete name, so stores
+    record what ran.
+    """
+    if spec.name == "auto":
         errors = []
         for candidate in AUTO_ORDER:
+            if candidate == "numpy" and spec.device not in CPU_DEVICES:
+                errors.append(f"numpy: runs on the CPU only, not on {spec.device!r}")
+                continue
             try:
-                backend = get_backend(candidate, threads, device)
+                backend = get_backend(replace(spec, name=candidate))
                 backend.describe()
                 return backend
             except (BackendUnavailable, ImportError) as e:
                 errors.append(f"{candidate}: {e}")
-        raise BackendUnavailable("no backend starts here: " + "; ".join(errors))
-    if name not in BACKENDS:
-        raise BackendUnavailable(f"unknown backend {name!r} (known: {', '.join(BACKENDS)})")
-    return Backend(name, threads, device)
+        where = "" if spec.device in CPU_DEVICES else f" on device {spec.device!r}"
+        raise BackendUnavailable(f"no backend starts here{where}: " + "; ".join(errors))
+    if spec.name not in BACKENDS:
+        raise BackendUnavailable(f"unknown backend {spec.name!r} (known: auto, "
+                                 f"{', '.join(BACKENDS)})")
+    if spec.name == "numpy" and spec.device not in CPU_DEVICES:
+        raise BackendUnavailable(f"the numpy backend runs on the CPU only, not on device "
+                                 f"{spec.device!r}")
+    return Backend(spec)
 
 
 def available_backends() -> dict[str, dict[str, Any] | str]:
@@ -119,7 +156,7 @@ def available_backends() -> dict[str, dict[str, Any] | str]:
     out: dict[str, dict[str, Any] | str] = {}
     for name in BACKENDS:
         try:
-            out[name] = get_backend(name).describe()
+            out[name] = get_backend(BackendSpec(name)).describe()
         except (BackendUnavailable, ImportError) as e:
             out[name] = f"unavailable: {e}"
     return out

@@ -1,7 +1,8 @@
 """Process-wide set-up of the fast backends: Taichi and OpenCL start once, lazily, and cache.
 
 - Compiled kernels are cached under one project-local directory (``DFD_CACHE_DIR``; ``make``
-  sets it to the checkout's ``.cache``): Taichi's offline cache, PyOpenCL's binary cache and PoCL's kernel cache.
+  sets it to the checkout's ``.cache``): Taichi's offline cache, PyOpenCL's binary cache and
+  PoCL's kernel cache.
 - ``threads`` caps CPU threads (Taichi ``cpu_max_num_threads``, PoCL ``POCL_CPU_MAX_CU_COUNT``,
   called ``POCL_MAX_PTHREAD_COUNT`` before PoCL 4), so several Dask workers never oversubscribe
   the cores. PoCL reads it when the process first uses OpenCL.
@@ -75,6 +76,33 @@ def init_taichi(arch: str = "cpu", threads: int | None = None) -> Any:
                                      f"{actual}); is the GPU driver present?")
         _taichi_state.update(ti=ti, arch=arch, threads=threads)
         return ti
+
+
+def taichi_arches(device: str | None) -> tuple[str, ...]:
+    """The Taichi arches a ``device`` asks for, in order: ``cpu`` (default), ``cuda``,
+    ``vulkan``, or ``gpu`` (CUDA, then Vulkan)."""
+    if device in (None, "cpu"):
+        return ("cpu",)
+    if device == "gpu":
+        return ("cuda", "vulkan")
+    if device in TAICHI_ARCHES:
+        return (device,)
+    raise BackendUnavailable(f"taichi device must be cpu, cuda, vulkan or gpu, got {device!r}")
+
+
+def start_taichi(device: str | None = None, threads: int | None = None) -> Any:
+    """Taichi on the first arch of :func:`taichi_arches` that starts; the ``taichi`` module.
+
+    Every Taichi kernel module starts Taichi through here, so every one accepts the same
+    device names.
+    """
+    errors = []
+    for arch in taichi_arches(device):
+        try:
+            return init_taichi(arch, threads)
+        except BackendUnavailable as e:
+            errors.append(str(e))
+    raise BackendUnavailable("; ".join(errors))
 
 
 def taichi_info() -> dict[str, Any]:

@@ -20,6 +20,13 @@ def run_cli(*args: str) -> int:
     return main([str(a) for a in args])
 
 
+def gpu_present() -> bool:
+    """Whether any GPU is visible here (an OpenCL GPU device, or an NVIDIA driver)."""
+    from benchmarks.common import gpu_devices
+
+    return bool(gpu_devices()) or shutil.which("nvidia-smi") is not None
+
+
 @pytest.fixture(scope="session")
 def small_dump(tmp_path_factory) -> Path:
     """A 9-frame 96×80 gradient stack: small enough for the NumPy reference in seconds."""

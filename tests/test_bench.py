@@ -10,8 +10,9 @@ from scipy import ndimage
 
 from benchmarks import baseline_opencv
 from benchmarks import search as bench
-from kernels.backends import get_backend
+from kernels.backends import BackendSpec, get_backend
 from kernels.runtime import BackendUnavailable
+from pipeline.store.manifest import parse_manifest
 from tests.conftest import run_cli
 
 
@@ -46,8 +47,7 @@ def tiny_stack():
     rng = np.random.default_rng(0)
     frames = np.stack([sensor_noise(defocus(sharp, sweep.sigma(depth, k)), rng, 30000, 0.004)
                        for k in range(spec.frames)])
-    return bench._stack(frames, depth.astype(np.float32), sweep,
-                        tuple(manifest["depth_range_mm"]), "96x72")
+    return bench._stack(frames, depth.astype(np.float32), parse_manifest(manifest), "96x72")
 
 
 def test_bench_size_reports_speed_agreement_and_accuracy(tiny_stack, monkeypatch):
@@ -55,7 +55,7 @@ def test_bench_size_reports_speed_agreement_and_accuracy(tiny_stack, monkeypatch
     backends = {}
     for name in ("numpy", "opencl"):
         try:
-            backends[name] = get_backend(name)
+            backends[name] = get_backend(BackendSpec(name))
             backends[name].describe()
         except (BackendUnavailable, ImportError):
             backends.pop(name, None)
@@ -84,7 +84,7 @@ def test_bench_size_reports_speed_agreement_and_accuracy(tiny_stack, monkeypatch
 
 def test_calibration_picks_the_fewest_levels_that_match(tiny_stack, monkeypatch):
     monkeypatch.setattr(bench, "CALIBRATION_LEVELS", (3, 41))
-    cal = bench.calibrate(tiny_stack, get_backend("numpy"), "numpy", lambda m: None)
+    cal = bench.calibrate(tiny_stack, get_backend(BackendSpec("numpy")), "numpy", lambda m: None)
     rms = {t["levels"]: t["delta_sigma_rms"] for t in cal["baseline"]}
     assert rms[41] < rms[3]  # a finer grid is more accurate
     assert cal["chosen_levels"] in (3, 41)

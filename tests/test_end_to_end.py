@@ -75,8 +75,7 @@ def test_tiled_depth_equals_whole_image(tmp_path):
                             frames=6, seed=3), dump, quiet=True)
     whole = ingest(dump, tmp_path / "whole.zarr", tile=512, quiet=True)
     tiled = ingest(dump, tmp_path / "tiled.zarr", tile=48, quiet=True)
-    config = load_pipeline_config()
-    config["depth"]["backend"] = "numpy"
+    config = load_pipeline_config(overrides={"depth": {"backend": "numpy"}})
     for store in (whole, tiled):
         run_depth(store, config, quiet=True)
     a, b = zarr.open_group(whole, mode="r"), zarr.open_group(tiled, mode="r")

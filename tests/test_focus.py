@@ -12,11 +12,11 @@ from scipy import ndimage
 
 from kernels import focus as fo
 from pipeline.config import load_pipeline_config
-from pipeline.methods import default_method
 from pipeline.simulate.focus_stack import SimulationSpec, simulate
 from pipeline.stages.depth import run_depth
 from pipeline.store.ingest import ingest
 from pipeline.store.layout import open_store
+from pipeline.store.manifest import parse_manifest
 from tests.conftest import run_cli
 
 
@@ -145,12 +145,13 @@ def test_uncalibrated_stage_sweep_defaults_to_dff(stage_dump, tmp_path, capsys):
     assert metrics["rms"] < 0.25 and metrics["valid_fraction"] > 0.9
 
 
-def test_default_method_by_calibration(stage_dump):
+def test_default_method_by_calibration(stage_dump, small_dump):
     m = json.loads((stage_dump / "acquisition.json").read_text())
-    assert default_method(m) == "dff"
-    assert default_method(m, blur_slope=0.5) == "geometric"
-    assert default_method({**m, "blur_slope_px": 0.5}) == "geometric"
-    assert default_method({"sweep": "image_distance"}) == "geometric"
+    assert parse_manifest(m).default_method() == "dff"
+    assert parse_manifest(m).default_method(blur_slope=0.5) == "geometric"
+    assert parse_manifest({**m, "blur_slope_px": 0.5}).default_method() == "geometric"
+    image_distance = json.loads((small_dump / "acquisition.json").read_text())
+    assert parse_manifest(image_distance).default_method() == "geometric"
 
 
 def test_dff_on_an_image_distance_sweep_gives_millimetres(small_dump, tmp_path, capsys):

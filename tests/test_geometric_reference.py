@@ -177,6 +177,7 @@ def test_shiftable_windows_keep_a_step_sharp():
 
 def test_shiftable_windows_widen_the_halo():
     bank = BlurBank.covering(3.0)
-    assert geo.halo(bank, geo.GeometricParams(window_radius=3)) == bank.halo + 3
+    assert geo.halo(bank, geo.GeometricParams(window_radius=3, shiftable_windows=False)) == (
+        bank.halo + 3)
     assert geo.halo(bank, geo.GeometricParams(window_radius=3, shiftable_windows=True)) == (
         bank.halo + 6)

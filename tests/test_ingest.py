@@ -45,7 +45,7 @@ def test_natural_sort_without_manifest(tmp_path):
     acq = open_dump(tmp_path / "d")
     assert [p.name for p in acq.files][:3] == ["img_0.tif", "img_1.tif", "img_2.tif"]
     assert acq.files[10].name == "img_10.tif"
-    assert acq.manifest["sweep"] == "stage" and acq.manifest["z_unit"] == "frame"
+    assert acq.manifest.sweep_kind == "stage" and acq.manifest.z_unit == "frame"
     assert natural_key("img_2") < natural_key("img_10")
 
 
@@ -87,8 +87,8 @@ def test_ome_multipage_tiff_takes_z_spacing(tmp_path):
     tifffile.imwrite(path, stack, metadata={"axes": "ZYX", "PhysicalSizeZ": 2.0,
                                              "PhysicalSizeZUnit": "µm"})
     m = open_dump(path).manifest
-    assert m["z_unit"] == "um"
-    assert [f["stage_z"] for f in m["frames"]] == pytest.approx([0, 2, 4])
+    assert m.z_unit == "um"
+    assert list(m.focus_positions()) == pytest.approx([0, 2, 4])
 
 
 def test_overwrite_is_needed_to_replace(small_dump, tmp_path):

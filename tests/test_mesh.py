@@ -17,6 +17,7 @@ from pipeline.config import load_pipeline_config
 from pipeline.simulate.focus_stack import SimulationSpec, simulate
 from pipeline.stages.depth import run_depth
 from pipeline.store.ingest import ingest
+from pipeline.store.layout import stack_manifest
 from pipeline.surface.evaluate import surface_errors, true_surface
 from pipeline.surface.grid import GridMeshSource
 from pipeline.surface.mesh import MeshOptions, run_mesh, surface_texture
@@ -287,9 +288,10 @@ def test_texture_falls_back_to_the_nearest_focused_frame(rendered):
     dump, store = rendered["dome"]
     g = zarr.open_group(store, mode="r")
     depth = np.asarray(g["depth"][...])
-    tex, what = surface_texture(g, depth, g.attrs["dfd"]["manifest"])
+    manifest = stack_manifest(g)
+    tex, what = surface_texture(g, depth, manifest)
     assert what == "nearest-focus frame"
-    focus = focus_positions(g.attrs["dfd"]["manifest"])
+    focus = focus_positions(manifest)
     frames = np.asarray(g["frames"][...]).astype(np.float32)
     k = np.argmin(np.abs(depth[None] - focus[:, None, None]), axis=0)
     expect = np.take_along_axis(frames, k[None], axis=0)[0]

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from kernels import get_backend
+from kernels import BackendSpec, get_backend
 from kernels.mrf import reference as mrf
 from kernels.runtime import BackendUnavailable
 from tests.test_mrf_reference import random_model
@@ -14,7 +14,7 @@ FAST = ("taichi", "opencl")
 @pytest.fixture(params=FAST)
 def fast_solve(request):
     try:
-        solve = get_backend(request.param).mrf_solve
+        solve = get_backend(BackendSpec(request.param)).mrf_solve
         model = random_model(3, 4, 2)
         solve(model, mrf.winner_take_all(model), mrf.Schedule((), 1))
     except (BackendUnavailable, ImportError) as e:
@@ -70,5 +70,5 @@ def test_unknown_devices_are_a_clear_error():
     with pytest.raises(BackendUnavailable, match="taichi device"):
         mrf_taichi.solve(model, mrf.winner_take_all(model), mrf.Schedule((), 1), device="tpu")
     with pytest.raises(BackendUnavailable, match="no OpenCL device matches"):
-        get_backend("opencl", device="no-such-device-xyz").mrf_solve(
+        get_backend(BackendSpec("opencl", device="no-such-device-xyz")).mrf_solve(
             model, mrf.winner_take_all(model), mrf.Schedule((), 1))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import zarr
 
-from pipeline.config import load_pipeline_config
+from pipeline.config import load_pipeline_config, with_overrides
 from pipeline.simulate.focus_stack import SimulationSpec, simulate
 from pipeline.stages.depth import run_depth
 from pipeline.store.ingest import ingest
@@ -83,7 +83,8 @@ def test_mrf_tiles_with_the_exact_halo_equal_the_whole_image(tmp_path):
             "mrf": {"optimizer": optimizer, "levels": 12, "iterations": 2, "quench": 1,
                     "scales": 2, "relax": 2}})
         run_depth(whole, config, quiet=True)
-        config["mrf"].update(whole_image_pixels=0, tile_halo="exact")
+        config = with_overrides(config, {"mrf": {"whole_image_pixels": 0,
+                                                 "tile_halo": "exact"}})
         run_depth(tiled, config, quiet=True)
         a, b = zarr.open_group(whole, mode="r"), zarr.open_group(tiled, mode="r")
         assert not b.attrs["dfd"]["arrays"]["depth"]["parameters"]["whole_image"]
@@ -105,7 +106,7 @@ def test_mrf_tiles_with_the_default_halo_stay_close_to_the_whole_image(tmp_path)
     config = load_pipeline_config(overrides={"depth": {"method": "mrf"},
                                              "mrf": {"levels": 24, "relax": 8}})
     run_depth(whole, config, quiet=True)
-    config["mrf"].update(whole_image_pixels=0, tile_halo=24)
+    config = with_overrides(config, {"mrf": {"whole_image_pixels": 0, "tile_halo": 24}})
     run_depth(tiled, config, quiet=True)
     a, b = (open_store(s)["depth"][...] for s in (whole, tiled))
     truth = np.load(dump / "ground_truth_depth.npy")

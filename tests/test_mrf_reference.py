@@ -181,7 +181,8 @@ def test_mrf_keeps_a_step_sharp_where_the_windowed_search_smears_it():
     frames = _pair((-1.5, 2.5), shape=(40, 80), step=40)
     field = _solve(frames, mrf.MRFParams(levels=41, scales=3))
     bank = BlurBank.covering(4.0, ratio=1.15)
-    found = geo.search_stack(frames, [(0, 1)], [(-4.0, 4.0)], bank, geo.GeometricParams(), 0.003)
+    found = geo.search_stack(frames, [(0, 1)], [(-4.0, 4.0)], bank,
+                             geo.GeometricParams(window_radius=3, shiftable_windows=False), 0.003)
 
     def between(ds):
         rows = ds[6:-6, 20:60]

@@ -81,10 +81,12 @@ def test_kernel_threads_never_oversubscribe():
 
 
 def test_conflicting_cluster_options_are_refused():
+    from pipeline.cli.options import cli_config
     from pipeline.errors import InputError
 
     with pytest.raises(InputError, match="--scheduler-file"):
-        Scheduling.from_config({"address": "tcp://x:1", "scheduler_file": "f.json"})
+        cli_config(None, (), [("schedule", "address", "--address", "tcp://x:1"),
+                              ("schedule", "scheduler_file", "--scheduler-file", "f.json")])
 
 
 def test_unaligned_tile_write_is_an_error(tiled, tmp_path):

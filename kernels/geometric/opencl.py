@@ -1,4 +1,5 @@
-"""The Δσ search of :mod:`kernels.geometric.reference` in OpenCL (PyOpenCL; PoCL on the CPU by default).
+"""The Δσ search of :mod:`kernels.geometric.reference` in OpenCL (PyOpenCL; PoCL on the CPU by
+default).
 
 Same arguments and answer as :func:`kernels.geometric.reference.search_stack`; the sources are in
 ``kernels/geometric.cl`` and the strip layout in :mod:`kernels.geometric.plan`. Per strip of output

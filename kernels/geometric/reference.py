@@ -56,14 +56,15 @@ FloatArray = NDArray[np.float32]
 
 @dataclass(frozen=True)
 class GeometricParams:
-    """Parameters of the Δσ search (defaults tuned on rendered stacks, see README)."""
+    """Parameters of the Δσ search (defaults tuned on rendered stacks, see README; these are
+    the defaults ``dfd depth`` runs)."""
 
-    window_radius: int = 3
+    window_radius: int = 4
     points: int = 8
     epsilon: float = 0.02
     noise_weight: float = 1.0
     precision_scale: float = 0.01
-    shiftable_windows: bool = False
+    shiftable_windows: bool = True
     window_switch_margin: float = 0.5
     window_switch_noise: float = 10.0
 

@@ -1,4 +1,5 @@
-"""The Δσ search of :mod:`kernels.geometric.reference` in Taichi (``ti.cpu`` by default; CUDA or Vulkan).
+"""The Δσ search of :mod:`kernels.geometric.reference` in Taichi (``ti.cpu`` by default; CUDA or
+Vulkan).
 
 Same arguments and answer as :func:`kernels.geometric.reference.search_stack`, organised as
 :mod:`kernels.geometric.plan` describes: per strip of output rows, every frame's bank levels once
@@ -33,19 +34,12 @@ from kernels.geometric.plan import (
     quantum_scale,
 )
 from kernels.geometric.reference import GeometricParams, StackSearch, select_stack_windows
-from kernels.runtime import BackendUnavailable, init_taichi, taichi_info, taichi_lock
+from kernels.runtime import BackendUnavailable, start_taichi, taichi_info, taichi_lock
 from kernels.scale_space import BlurBank
 
 BLOCK = 16  # columns per unrolled block
 STRIP_ROWS = 64  # output rows per strip on the CPU
 STRIP_BUDGET = 256 << 20  # bytes of intermediate arrays per strip
-
-
-def _arch(device: str | None) -> str:
-    arch = (device or "cpu").lower()
-    if arch not in ("cpu", "cuda", "vulkan"):
-        raise BackendUnavailable(f"taichi device must be cpu, cuda or vulkan, got {device!r}")
-    return arch
 
 
 @functools.cache
@@ -280,7 +274,7 @@ def search_stack(
         empty = np.empty((0, height, width), np.float32)
         return StackSearch(empty, empty.copy(), empty.copy())
     plan = plan_stack(pairs, intervals, bank, params, noise_sigma)
-    ti = init_taichi(_arch(device), threads)
+    ti = start_taichi(device, threads)
     k = _kernels(ti)
     wr, pad = plan.window_radius, plan.pad
 
@@ -296,7 +290,7 @@ def search_stack(
     nz = plan.max_sides
     # bank planes (f32), int64 window sums (vsp, vsr) and f32 moments (mp, mr) per row
     per_row = 4 * n_planes * (lev_cols + src_cols) + nz * lev_cols * (2 * 8 + 2 * 4)
-    rows = max(1, min(height, STRIP_ROWS if _arch(device) == "cpu" else height,
+    rows = max(1, min(height, STRIP_ROWS if taichi_info()["arch"] == "cpu" else height,
                       STRIP_BUDGET // per_row - 2 * wr))
     lev_rows = rows + 2 * wr
     src_rows = lev_rows + 2 * plan.r_max
@@ -356,9 +350,9 @@ def search_stack(
 
 def describe(device: str | None = None, threads: int | None = None) -> dict[str, Any]:
     """Backend, device and versions (raises :class:`BackendUnavailable` when it cannot start)."""
-    arch = _arch(device)
-    ti = init_taichi(arch, threads)
+    ti = start_taichi(device, threads)
     info = taichi_info()
+    arch = info["arch"]
     return {
         "backend": "taichi",
         "device": arch if arch != "cpu" else _cpu_name(),

@@ -1,9 +1,9 @@
 """The MRF optimisers of :mod:`kernels.mrf.reference` as OpenCL kernels (``kernels/mrf.cl``).
 
 One launch runs a half-sweep over one checkerboard colour, in integers exactly as
-:func:`kernels.mrf.reference.solve`: ICM's argmin with ties to the smallest label, or the integer heat-bath
-draw with the same counter-based random number. The labels are identical to the reference's on
-any OpenCL device.
+:func:`kernels.mrf.reference.solve`: ICM's argmin with ties to the smallest label, or the
+integer heat-bath draw with the same counter-based random number. The labels are identical to
+the reference's on any OpenCL device.
 
 ``device``: as :func:`kernels.runtime.opencl_context` (``None``/``"cpu"`` PoCL, ``"gpu"``, ``"P:D"``
 or part of a device name; ``DFD_OPENCL_DEVICE`` overrides ``None``).

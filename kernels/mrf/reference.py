@@ -201,8 +201,8 @@ def data_volume(
 ) -> NDArray[np.float32]:
     """``Φ(y, Δσ_l)`` for every label, ``(H, W, L)``: the moment form of Eq. 25 at one ``Δσ``.
 
-    Equal to :func:`kernels.geometric.reference.data_term` on a constant map, but each label reads one
-    bank interval, so its cost is three array operations.
+    Equal to :func:`kernels.geometric.reference.data_term` on a constant map, but each label reads
+    one bank interval, so its cost is three array operations.
     """
     out = np.empty((len(delta_sigma),) + negative.p.shape[1:], np.float32)
     for n, ds in enumerate(delta_sigma):

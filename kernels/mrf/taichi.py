@@ -1,8 +1,8 @@
 """The MRF optimisers of :mod:`kernels.mrf.reference` as Taichi kernels (CPU, CUDA or Vulkan).
 
 One kernel runs a half-sweep: every pixel of one checkerboard colour computes its local energy
-for each label in integers, exactly as :func:`kernels.mrf.reference.solve` does, and takes the least one
-(ICM, ties to the smallest label) or draws from the integer heat bath with the same
+for each label in integers, exactly as :func:`kernels.mrf.reference.solve` does, and takes the
+least one (ICM, ties to the smallest label) or draws from the integer heat bath with the same
 counter-based random number (simulated annealing). The labels it returns are therefore identical
 to the reference's, bit for bit, on every architecture.
 
@@ -16,27 +16,7 @@ from typing import Any
 import numpy as np
 
 from kernels.mrf.reference import LabelModel, Schedule, SolveResult, energy, gibbs_weights
-from kernels.runtime import BackendUnavailable, init_taichi, taichi_info, taichi_lock
-
-
-def _arch(device: str | None) -> list[str]:
-    if device in (None, "cpu"):
-        return ["cpu"]
-    if device == "gpu":
-        return ["cuda", "vulkan"]
-    if device in ("cuda", "vulkan"):
-        return [device]
-    raise BackendUnavailable(f"taichi device must be cpu, cuda, vulkan or gpu, got {device!r}")
-
-
-def _start(device: str | None, threads: int | None) -> Any:
-    errors = []
-    for arch in _arch(device):
-        try:
-            return init_taichi(arch, threads)
-        except BackendUnavailable as e:
-            errors.append(str(e))
-    raise BackendUnavailable("; ".join(errors))
+from kernels.runtime import start_taichi, taichi_info, taichi_lock
 
 
 @functools.cache
@@ -138,7 +118,7 @@ def solve(
     threads: int | None = None,
 ) -> SolveResult:
     """:func:`kernels.mrf.reference.solve` on Taichi: the same schedule, the same labels."""
-    ti = _start(device, threads)
+    ti = start_taichi(device, threads)
     with taichi_lock():
         half_sweep = _kernels()
         args = [_device_array(ti, a) for a in (model.data, model.pairwise, model.weight_x,
@@ -168,6 +148,6 @@ def solve(
 
 
 def describe(device: str | None = None, threads: int | None = None) -> dict[str, Any]:
-    ti = _start(device, threads)
+    ti = start_taichi(device, threads)
     return {"backend": "taichi", "device": taichi_info().get("arch"),
             "threads": threads, "versions": {"taichi": ".".join(map(str, ti.__version__))}}

@@ -13,15 +13,17 @@ import traceback
 import click
 
 from kernels.runtime import BackendUnavailable
-from pipeline.cli.bench import backends, bench
+from pipeline.cli.aif import aif
+from pipeline.cli.backends import backends
+from pipeline.cli.bench import bench
 from pipeline.cli.demo import demo
 from pipeline.cli.depth import depth
 from pipeline.cli.evaluate import evaluate
 from pipeline.cli.export import export
 from pipeline.cli.ingest import ingest
 from pipeline.cli.mesh import mesh
+from pipeline.cli.register import register
 from pipeline.cli.simulate import simulate
-from pipeline.cli.stacks import aif, register
 from pipeline.errors import InputError
 
 

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import click
 
+from pipeline.cli.options import cli_config
+
 
 @click.command()
 @click.option("--out", type=click.Path(path_type=Path), default=Path("out/demo"),
@@ -15,4 +17,4 @@ def demo(out: Path, backend: str | None) -> None:
     """Simulate, ingest, depth, evaluate and export the default 13-frame gradient stack."""
     from pipeline.runs.demo import run_demo
 
-    run_demo(out, backend)
+    run_demo(out, cli_config(None, (), [("depth", "backend", "--backend", backend)]))

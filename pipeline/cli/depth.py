@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from pipeline.cli.options import backend_name, parse_set
+from pipeline.cli.options import cli_config, config_options
 
 
 @click.command()
@@ -15,7 +15,6 @@ from pipeline.cli.options import backend_name, parse_set
               help="geometric | dff | mrf (default: geometric if calibrated, else dff).")
 @click.option("--k", "k", type=int, default=None, help="K-pair step (default round(0.35 N)).")
 @click.option("--backend", default=None, help="numpy | taichi | opencl (or DFD_BACKEND).")
-@click.option("--config", "config_file", default=None, help="Pipeline preset or TOML file.")
 @click.option("--depth-range", nargs=2, type=float, default=None,
               help="Working range MIN MAX (overrides the manifest).")
 @click.option("--blur-slope", type=float, default=None,
@@ -37,8 +36,7 @@ from pipeline.cli.options import backend_name, parse_set
 @click.option("--levels", type=int, default=None, help="MRF: number of Δσ labels.")
 @click.option("--iterations", type=int, default=None,
               help="MRF: sweeps per pyramid level (ICM at most; SA annealing).")
-@click.option("--set", "settings", multiple=True, metavar="SECTION.KEY=VALUE",
-              help="Override any config value, e.g. geometric.window_radius=4.")
+@config_options("geometric.window_radius=4")
 @click.option("-q", "--quiet", is_flag=True)
 def depth(store: Path, method: str | None, k: int | None, backend: str | None,
           config_file: str | None, depth_range: tuple[float, float] | None,
@@ -49,20 +47,22 @@ def depth(store: Path, method: str | None, k: int | None, backend: str | None,
           iterations: int | None,
           settings: tuple[str, ...], quiet: bool) -> None:
     """Compute depth and confidence for a store."""
-    from pipeline.config import load_pipeline_config, merge
     from pipeline.stages.depth import run_depth
 
-    config = load_pipeline_config(config_file, parse_set(settings))
-    config = merge(config, {
-        "depth": {"method": method, "k": k,
-                  "depth_range": list(depth_range) if depth_range else None,
-                  "blur_slope": blur_slope, "threads": threads, "device": device},
-        "schedule": {"scheduler": scheduler, "workers": workers,
-                     "local_cluster": local_cluster, "address": address,
-                     "scheduler_file": scheduler_file},
-        "mrf": {"optimizer": mrf_optimizer, "lambda": smoothness, "levels": levels,
-                "iterations": iterations}})
-    config["depth"]["backend"] = backend_name(backend, config)
+    config = cli_config(config_file, settings, [
+        ("depth", "method", "--method", method), ("depth", "k", "--k", k),
+        ("depth", "backend", "--backend", backend),
+        ("depth", "depth_range", "--depth-range", depth_range),
+        ("depth", "blur_slope", "--blur-slope", blur_slope),
+        ("depth", "threads", "--threads", threads), ("depth", "device", "--device", device),
+        ("schedule", "scheduler", "--scheduler", scheduler),
+        ("schedule", "workers", "--workers", workers),
+        ("schedule", "local_cluster", "--local-cluster", local_cluster),
+        ("schedule", "address", "--address", address),
+        ("schedule", "scheduler_file", "--scheduler-file", scheduler_file),
+        ("mrf", "optimizer", "--mrf-optimizer", mrf_optimizer),
+        ("mrf", "lambda", "--lambda", smoothness), ("mrf", "levels", "--levels", levels),
+        ("mrf", "iterations", "--iterations", iterations)])
     summary = run_depth(store, config, resume=resume, quiet=quiet)
     if not quiet:
         click.echo(f"depth: {summary['method']} on {summary['tiles']} tiles in "

@@ -8,6 +8,8 @@ from typing import Any
 
 import click
 
+from pipeline.cli.options import cli_config, config_options
+
 
 @click.command(name="mesh")
 @click.argument("store", type=click.Path(path_type=Path))
@@ -43,24 +45,21 @@ import click
               help="Also render a shaded, textured view to this PNG.")
 @click.option("--z-exaggeration", default=None,
               help="Preview heights ×X, or 'auto' (default; the file keeps true scale).")
-@click.option("--config", "config_file", default=None, help="Pipeline preset or TOML file.")
-@click.option("--set", "settings", multiple=True, metavar="SECTION.KEY=VALUE",
-              help="Override any config value, e.g. mesh.poisson_depth=10.")
+@config_options("mesh.poisson_depth=10")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary to stdout.")
 @click.option("-q", "--quiet", is_flag=True)
 def mesh(store: Path, out: Path, preview: Path | None, config_file: str | None,
          settings: tuple[str, ...], as_json: bool, quiet: bool, z_sign: str | None,
          **options: Any) -> None:
     """Build a textured surface from a store's depth map (PLY, OBJ, STL; points PLY, PCD)."""
-    from pipeline.cli.options import parse_set
-    from pipeline.config import load_pipeline_config, merge
-    from pipeline.surface.mesh import MeshOptions, run_mesh
+    from pipeline.surface.mesh import run_mesh
 
-    config = load_pipeline_config(config_file, parse_set(settings))
     options["z_sign"] = int(z_sign) if z_sign is not None else None
-    table = merge(config.get("mesh", {}), options)
-    opts = MeshOptions.from_config(table)
-    summary = run_mesh(store, out, opts, preview=preview, quiet=quiet)
+    flags = {"max_slope_deg": "--max-slope"}
+    config = cli_config(config_file, settings, [
+        ("mesh", key, flags.get(key, "--" + key.replace("_", "-")), value)
+        for key, value in options.items()])
+    summary = run_mesh(store, out, config.mesh, preview=preview, quiet=quiet)
     if not quiet:
         what = (f"{summary['vertices']:,} points" if summary["kind"] == "points" else
                 f"{summary['vertices']:,} vertices, {summary['faces']:,} triangles "

@@ -1,38 +1,38 @@
-"""Option parsing shared by the commands: ``--set`` overrides and the backend choice."""
+"""What the commands share: ``--config``/``--set`` and building the configuration from options."""
 
 from __future__ import annotations
 
-import os
-from typing import Any
+from collections.abc import Callable, Iterable
+from typing import Any, TypeVar
 
-from pipeline.errors import InputError
+import click
 
+from pipeline.config import PipelineConfig, load_config
 
-def parse_set(values: tuple[str, ...]) -> dict[str, Any]:
-    """``--set geometric.window_radius=4`` → ``{"geometric": {"window_radius": 4}}``."""
-    import tomllib
-
-    out: dict[str, Any] = {}
-    for item in values:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise InputError("--set", f"expected SECTION.KEY=VALUE, got {item!r}")
-        try:
-            value = tomllib.loads(f"v = {raw}")["v"]
-        except tomllib.TOMLDecodeError:
-            value = raw
-        node = out
-        *parents, leaf = key.split(".")
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[leaf] = value
-    return out
+F = TypeVar("F", bound=Callable[..., Any])
 
 
-def backend_name(cli_value: str | None, config: dict[str, Any]) -> str:
-    """The one place a backend name is chosen: ``--backend``, then ``DFD_BACKEND``, then config.
+def config_options(example: str) -> Callable[[F], F]:
+    """``--config PRESET_OR_TOML`` and ``--set SECTION.KEY=VALUE`` (repeatable)."""
+    def decorate(f: F) -> F:
+        f = click.option("--set", "settings", multiple=True, metavar="SECTION.KEY=VALUE",
+                         help=f"Override any config value, e.g. {example}.")(f)
+        return click.option("--config", "config_file", default=None,
+                            help="Pipeline preset or TOML file.")(f)
+    return decorate
 
-    ``auto`` is resolved by the depth stage to the backend that starts, so stores record what
-    ran.
+
+def cli_config(config_file: str | None, settings: tuple[str, ...],
+               flagged: Iterable[tuple[str, str, str, Any]] = ()) -> PipelineConfig:
+    """The configuration of one command: presets, ``--set``, then the options that were given.
+
+    ``flagged``: ``(section, key, option, value)`` for each command-line option that maps to a
+    config key; ``None`` values (options not given) leave the key alone. Errors name the option.
     """
-    return cli_value or os.environ.get("DFD_BACKEND") or config["depth"].get("backend", "auto")
+    options: dict[str, dict[str, Any]] = {}
+    flags: dict[tuple[str, str], str] = {}
+    for section, key, flag, value in flagged:
+        if value is not None:
+            options.setdefault(section, {})[key] = value
+            flags[section, key] = flag
+    return load_config(config_file, settings, options, flags)

@@ -9,7 +9,11 @@ from typing import Any, ClassVar, Protocol
 import numpy as np
 import zarr
 
+from kernels.backends import BackendSpec
+from pipeline.config import PipelineConfig
+from pipeline.errors import InputError
 from pipeline.store.layout import OutputSpec
+from pipeline.store.manifest import FocusSweep, Manifest
 
 TileCompute = Callable[[np.ndarray, tuple[slice, slice]], dict[str, np.ndarray]]
 
@@ -25,8 +29,18 @@ class StackContext:
     """What a method may know of a stack before it sees any tile."""
 
     frames: zarr.Array
-    manifest: dict[str, Any]
-    depth_unit: str
+    manifest: Manifest
+
+    @property
+    def depth_unit(self) -> str:
+        return self.manifest.depth_unit
+
+    def focus_sweep(self, method: str) -> FocusSweep:
+        """The manifest of a defocus stack, which the K-pair and focus methods need."""
+        if not isinstance(self.manifest, FocusSweep):
+            raise InputError("--method", f"{method} needs a focus sweep, not a "
+                                         f"{self.manifest.sweep_kind!r} acquisition")
+        return self.manifest
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -68,7 +82,14 @@ class MethodPlan:
 
 
 class DepthMethod(Protocol):
+    """A ``dfd depth --method``: from what is known before any tile, the per-tile plan.
+
+    ``backend`` is the started backend (``auto`` resolved, threads set); every kernel call of
+    the method's tiles gets it.
+    """
+
     name: ClassVar[str]
 
-    def plan(self, context: StackContext, config: dict[str, Any]) -> MethodPlan: ...
+    def plan(self, context: StackContext, config: PipelineConfig,
+             backend: BackendSpec) -> MethodPlan: ...
 

@@ -15,22 +15,18 @@ all-in-focus stage can reuse.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import numpy as np
 
+from kernels.backends import BackendSpec
 from kernels.focus import FocusParams, depth_from_focus, halo
 from kernels.noise import stack_noise_sigma
 from kernels.optics import ThinLens
-from pipeline.errors import InputError, optics_errors
+from pipeline.config import PipelineConfig
 from pipeline.methods.base import MethodPlan, StackContext
 from pipeline.store.layout import OutputSpec
-
-
-def focus_positions(manifest: dict[str, Any]) -> np.ndarray:
-    """Each frame's focus setting in the sweep's coordinate: ``stage_z`` or ``v`` (mm)."""
-    key = "image_distance_mm" if manifest["sweep"] == "image_distance" else "stage_z"
-    return np.array([f[key] for f in manifest["frames"]], dtype=np.float64)
+from pipeline.store.manifest import ImageDistanceManifest
 
 
 @dataclass(frozen=True)
@@ -58,22 +54,15 @@ class DffTile:
 class DffMethod:
     name: ClassVar[str] = "dff"
 
-    def plan(self, context: StackContext, config: dict[str, Any]) -> MethodPlan:
+    def plan(self, context: StackContext, config: PipelineConfig,
+             backend: BackendSpec) -> MethodPlan:
         _, h, w = context.shape
-        cfg = config.get("dff", {})
-        try:
-            params = FocusParams(**{k: v for k, v in cfg.items()
-                                    if k in FocusParams.__dataclass_fields__})
-        except (TypeError, ValueError) as e:
-            raise InputError("dff", str(e)) from None
-        manifest = context.manifest
-        lens = None
-        if manifest["sweep"] == "image_distance":
-            o = manifest["optics"]
-            with optics_errors():
-                lens = ThinLens(o["focal_length_mm"], o["lens_radius_mm"], o["rho_px_per_mm"])
+        manifest = context.focus_sweep(self.name)
+        params = config.dff.params()
+        # image-distance sweeps: the in-focus v becomes D by the thin lens; stage sweeps: z*
+        lens = manifest.lens if isinstance(manifest, ImageDistanceManifest) else None
         noise = stack_noise_sigma(context.central_crop())
-        compute = DffTile(tuple(float(p) for p in focus_positions(manifest)), params, lens,
+        compute = DffTile(tuple(float(p) for p in manifest.focus_positions()), params, lens,
                           noise, context.scale)
         outputs = [OutputSpec("depth", (h, w)), OutputSpec("confidence", (h, w), fill_value=0.0),
                    OutputSpec("focus_index", (h, w))]

@@ -3,36 +3,34 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import numpy as np
 
-from kernels import get_backend
+from kernels import BackendSpec, get_backend
 from kernels.geometric.reference import GeometricParams, halo
 from kernels.noise import stack_noise_sigma
 from kernels.optics import Sweep
 from kernels.scale_space import BlurBank
-from pipeline.errors import InputError
+from pipeline.config import PipelineConfig
+from pipeline.config.sections import FusionConfig
 from pipeline.methods.base import MethodPlan, StackContext
 from pipeline.methods.calibration import calibrate_blur_slope
-from pipeline.methods.pairs import FusionParams, PairPlan, fuse_pairs
+from pipeline.methods.pairs import PairPlan, fuse_pairs
 from pipeline.store.layout import OutputSpec
-from pipeline.store.sweeps import is_calibrated, sweep_from_manifest
 
 
 @dataclass(frozen=True)
 class GeometricTile:
     """The per-tile work of the geometric method; picklable for process workers."""
 
-    backend: str
-    threads: int | None
-    device: str | None
+    backend: BackendSpec
     sweep: Sweep
     pairs: tuple[tuple[int, int], ...]
     intervals: tuple[tuple[float, float], ...]
     bank: BlurBank
     params: GeometricParams
-    fusion: FusionParams
+    fusion: FusionConfig
     depth_range: tuple[float, float]
     noise_sigma: float
     scale: float
@@ -40,9 +38,8 @@ class GeometricTile:
 
     def __call__(self, block: np.ndarray, inner: tuple[slice, slice]) -> dict[str, np.ndarray]:
         frames = block.astype(np.float32) * np.float32(self.scale)
-        backend = get_backend(self.backend, self.threads, self.device)
-        found = backend.search_stack(frames, self.pairs, self.intervals, self.bank,
-                                     self.params, self.noise_sigma)
+        found = get_backend(self.backend).search_stack(
+            frames, self.pairs, self.intervals, self.bank, self.params, self.noise_sigma)
         crop = (slice(None),) + inner
         delta, residual = found.delta_sigma[crop], found.residual[crop]
         depths, pair_conf, depth, conf = fuse_pairs(delta, found.confidence[crop], self.sweep,
@@ -54,50 +51,28 @@ class GeometricTile:
         return out
 
 
-def geometric_params(geo: dict[str, Any]) -> GeometricParams:
-    """The search parameters of a ``[geometric]`` config section (ValueError if out of range)."""
-    return GeometricParams(
-        window_radius=int(geo["window_radius"]), points=int(geo["points"]),
-        epsilon=float(geo["epsilon"]), noise_weight=float(geo["noise_weight"]),
-        precision_scale=float(geo["precision_scale"]),
-        shiftable_windows=bool(geo["shiftable_windows"]),
-        window_switch_margin=float(geo["window_switch_margin"]),
-        window_switch_noise=float(geo["window_switch_noise"]))
-
-
-def bank_covering(reach: float, geo: dict[str, Any]) -> BlurBank:
-    """The blur bank of a ``[geometric]`` config section, covering ``|Δσ| ≤ reach``."""
-    return BlurBank.covering(reach, ratio=float(geo["bank_ratio"]),
-                             sigma_min=float(geo["sigma_min"]), truncate=float(geo["truncate"]))
-
-
 class GeometricMethod:
     name: ClassVar[str] = "geometric"
 
-    def plan(self, context: StackContext, config: dict[str, Any]) -> MethodPlan:
+    def plan(self, context: StackContext, config: PipelineConfig,
+             backend: BackendSpec) -> MethodPlan:
         _, h, w = context.shape
-        depth_cfg, geo, fus = config["depth"], config["geometric"], config["fusion"]
+        manifest = context.focus_sweep(self.name)
         calibration = None
-        slope = depth_cfg.get("blur_slope")
-        if not is_calibrated(context.manifest, slope):
+        slope = config.depth.blur_slope
+        if not manifest.is_calibrated(slope):
             # an uncalibrated stage sweep: estimate c from the stack (OPTICS.md, Stage sweeps)
-            calibration = calibrate_blur_slope(context, config)
+            calibration = calibrate_blur_slope(context, manifest, config, backend)
             slope = calibration["blur_slope"]
-        sweep = sweep_from_manifest(context.manifest, slope)
-        pp = PairPlan.of(context, depth_cfg, sweep)
-        try:
-            params = geometric_params(geo)
-            bank = bank_covering(pp.reach, geo)
-            fusion = FusionParams.from_config(fus)
-        except ValueError as e:
-            raise InputError("geometric", str(e)) from None
+        sweep = manifest.sweep(slope)
+        pp = PairPlan.of(manifest, config.depth, sweep)
+        params = config.geometric.params()
+        bank = config.geometric.bank(pp.reach)
         noise = stack_noise_sigma(context.central_crop())
         compute = GeometricTile(
-            backend=depth_cfg["backend"], threads=depth_cfg.get("threads"),
-            device=depth_cfg.get("device"), sweep=sweep,
-            pairs=pp.pairs, intervals=pp.intervals, bank=bank, params=params, fusion=fusion,
-            depth_range=pp.depth_range, noise_sigma=noise, scale=context.scale,
-            keep_intermediates=bool(geo.get("keep_intermediates", True)))
+            backend=backend, sweep=sweep, pairs=pp.pairs, intervals=pp.intervals, bank=bank,
+            params=params, fusion=config.fusion, depth_range=pp.depth_range, noise_sigma=noise,
+            scale=context.scale, keep_intermediates=config.geometric.keep_intermediates)
         p = len(pp.pairs)
         outputs = [OutputSpec("depth", (h, w)), OutputSpec("confidence", (h, w), fill_value=0.0),
                    OutputSpec("pairs/depth", (p, h, w)),
@@ -109,12 +84,12 @@ class GeometricMethod:
             **pp.parameters(),
             "geometric": asdict(params),
             "bank": {"sigmas": list(bank.sigmas), "truncate": bank.truncate,
-                     "ratio": float(geo["bank_ratio"])},
-            "fusion": asdict(fusion), "noise_sigma": noise,
+                     "ratio": config.geometric.bank_ratio},
+            "fusion": asdict(config.fusion), "noise_sigma": noise,
         }
-        if context.manifest["sweep"] == "stage":
+        if manifest.sweep_kind == "stage":
             parameters["blur_slope"] = calibration or {
                 "blur_slope": sweep.blur_slope,
-                "source": "option" if depth_cfg.get("blur_slope") else "manifest"}
+                "source": "option" if config.depth.blur_slope else "manifest"}
         return MethodPlan(halo(bank, params), outputs, compute, parameters,
                           context.depth_unit)

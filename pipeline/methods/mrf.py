@@ -1,9 +1,9 @@
 """``--method mrf``: the MAP blur field of each K-pair (§2.1), Eq. 29 per pair, K-pair fusion.
 
 The MRF couples every pixel to its neighbours, so a tile is only exact with a halo as wide as
-the optimiser's reach (:func:`kernels.mrf.reference.halo`: the blur bank and window, two pixels per sweep
-on each pyramid level scaled by the level, and the relaxation). That reach is most of a normal
-image, so the method runs on the whole image as one tile when it has at most
+the optimiser's reach (:func:`kernels.mrf.reference.halo`: the blur bank and window, two pixels
+per sweep on each pyramid level scaled by the level, and the relaxation). That reach is most of
+a normal image, so the method runs on the whole image as one tile when it has at most
 ``mrf.whole_image_pixels`` pixels (memory grows as pixels × levels: about 2.7 kB per pixel and
 pair in flight with 64 labels). Larger images run on the store's tiles with a halo of
 ``mrf.tile_halo`` pixels (default 96: on our 640×480 stacks, 256² tiles with it give the
@@ -17,77 +17,34 @@ from __future__ import annotations
 
 import os
 from dataclasses import asdict, dataclass
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import numpy as np
 
-from kernels import get_backend
+from kernels import BackendSpec, get_backend
 from kernels.focused_image import focused_image
 from kernels.mrf.reference import MRFParams, halo, mrf_stack, neighbour_contrast, pyramid_scales
 from kernels.noise import stack_noise_sigma
 from kernels.optics import Sweep
 from kernels.scale_space import BlurBank
-from pipeline.errors import InputError
+from pipeline.config import PipelineConfig
+from pipeline.config.sections import FusionConfig
 from pipeline.methods.base import MethodPlan, StackContext
-from pipeline.methods.geometric import bank_covering
-from pipeline.methods.pairs import FusionParams, PairPlan, fuse_pairs
+from pipeline.methods.pairs import PairPlan, fuse_pairs
 from pipeline.store.layout import OutputSpec
-from pipeline.store.sweeps import sweep_from_manifest
-
-# [mrf] config keys → MRFParams fields
-_PARAMS = {"levels": "levels", "window_radius": "window_radius", "lambda": "smoothness",
-           "truncation": "truncation", "edge_scale": "edge_scale", "optimizer": "optimizer",
-           "iterations": "iterations", "quench": "quench", "t_start": "t_start",
-           "t_end": "t_end", "t_refine": "t_refine", "seed": "seed", "scales": "scales",
-           "relax": "relax", "relax_truncation": "relax_truncation",
-           "noise_weight": "noise_weight", "precision_scale": "precision_scale"}
-
-
-def mrf_params(table: dict[str, Any]) -> MRFParams:
-    """``MRFParams`` from the ``[mrf]`` table; a bad value is an InputError naming its key."""
-    kwargs = {}
-    for key, field in _PARAMS.items():
-        if key in table:
-            default = getattr(MRFParams, field)
-            try:
-                kwargs[field] = type(default)(table[key])
-            except (TypeError, ValueError):
-                raise InputError(f"mrf.{key}", f"expected a {type(default).__name__}, "
-                                               f"got {table[key]!r}") from None
-    try:
-        return MRFParams(**kwargs)
-    except ValueError as e:
-        message = str(e)
-        field = message.split()[0]
-        key = next((k for k, f in _PARAMS.items() if f == field), field)
-        raise InputError(f"mrf.{key}", message.replace(field, key, 1)) from None
-
-
-def _tile_halo(value: Any, exact: int) -> int:
-    """``mrf.tile_halo``: ``"exact"`` or a number of pixels (at most the exact reach)."""
-    if value == "exact":
-        return exact
-    try:
-        cap = int(value)
-    except (TypeError, ValueError):
-        cap = -1
-    if cap < 0:
-        raise InputError("mrf.tile_halo", f'expected "exact" or pixels >= 0, got {value!r}')
-    return min(exact, cap)
 
 
 @dataclass(frozen=True)
 class MRFTile:
     """The per-tile work of the MRF method; picklable for process workers."""
 
-    backend: str
-    threads: int | None
+    backend: BackendSpec
     sweep: Sweep
     pairs: tuple[tuple[int, int], ...]
     intervals: tuple[tuple[float, float], ...]
     bank: BlurBank
     params: MRFParams
-    fusion: FusionParams
+    fusion: FusionConfig
     depth_range: tuple[float, float]
     noise_sigma: float
     contrast: float
@@ -96,10 +53,10 @@ class MRFTile:
     def __call__(self, block: np.ndarray, inner: tuple[slice, slice],
                  origin: tuple[int, int] = (0, 0)) -> dict[str, np.ndarray]:
         frames = block.astype(np.float32) * np.float32(self.scale)
-        solver = get_backend(self.backend, self.threads).mrf_solve
+        solver = get_backend(self.backend).mrf_solve
         found = mrf_stack(frames, self.pairs, self.intervals, self.bank, self.params,
                           self.noise_sigma, self.contrast, solver, origin,
-                          workers=self.threads or os.cpu_count() or 1)
+                          workers=self.backend.threads or os.cpu_count() or 1)
         # fused on the whole block: the focused image reads two pixels around each pixel
         delta, residual = found.delta_sigma, found.residual
         depths, pair_conf, depth, conf = fuse_pairs(delta, found.confidence, self.sweep,
@@ -114,33 +71,31 @@ class MRFTile:
 class MRFMethod:
     name: ClassVar[str] = "mrf"
 
-    def plan(self, context: StackContext, config: dict[str, Any]) -> MethodPlan:
+    def plan(self, context: StackContext, config: PipelineConfig,
+             backend: BackendSpec) -> MethodPlan:
         _, h, w = context.shape
-        depth_cfg, table, geo, fus = (config["depth"], config.get("mrf", {}),
-                                      config["geometric"], config["fusion"])
-        sweep = sweep_from_manifest(context.manifest, depth_cfg.get("blur_slope"))
-        pp = PairPlan.of(context, depth_cfg, sweep)
-        params = mrf_params(table)
+        manifest = context.focus_sweep(self.name)
+        sweep = manifest.sweep(config.depth.blur_slope)
+        pp = PairPlan.of(manifest, config.depth, sweep)
+        params = config.mrf.params()
         params = MRFParams(**{**asdict(params),
                               "scales": pyramid_scales((h, w), params.scales)})
-        try:
-            bank = bank_covering(pp.reach, geo)
-            fusion = FusionParams.from_config(fus)
-        except ValueError as e:
-            raise InputError("geometric", str(e)) from None
+        bank = config.geometric.bank(pp.reach)
         crop = context.central_crop()
         noise = stack_noise_sigma(crop)
         contrast = neighbour_contrast(crop.mean(axis=0))
         compute = MRFTile(
-            backend=depth_cfg["backend"], threads=depth_cfg.get("threads"), sweep=sweep,
-            pairs=pp.pairs, intervals=pp.intervals, bank=bank, params=params, fusion=fusion,
+            backend=backend, sweep=sweep,
+            pairs=pp.pairs, intervals=pp.intervals, bank=bank, params=params,
+            fusion=config.fusion,
             depth_range=pp.depth_range, noise_sigma=noise, contrast=contrast,
             scale=context.scale)
         exact = halo(bank, params)
-        whole = h * w <= int(table.get("whole_image_pixels", 1 << 20))
+        whole = h * w <= config.mrf.whole_image_pixels
         chunk = int(context.frames.chunks[-1])
         tile = -(-max(h, w) // chunk) * chunk if whole else None
-        tile_halo = exact if whole else _tile_halo(table.get("tile_halo", "exact"), exact)
+        cap = config.mrf.tile_halo
+        tile_halo = exact if whole or cap == "exact" else min(exact, int(cap))
         p = len(pp.pairs)
         outputs = [OutputSpec("depth", (h, w)), OutputSpec("confidence", (h, w), fill_value=0.0),
                    OutputSpec("aif", (h, w)),
@@ -152,8 +107,8 @@ class MRFMethod:
             **pp.parameters(),
             "mrf": asdict(params),
             "bank": {"sigmas": list(bank.sigmas), "truncate": bank.truncate,
-                     "ratio": float(geo["bank_ratio"])},
-            "fusion": asdict(fusion), "noise_sigma": noise, "edge_contrast": contrast,
+                     "ratio": config.geometric.bank_ratio},
+            "fusion": asdict(config.fusion), "noise_sigma": noise, "edge_contrast": contrast,
             "exact_halo": exact, "whole_image": whole,
         }
         return MethodPlan(tile_halo, outputs, compute, parameters, context.depth_unit,

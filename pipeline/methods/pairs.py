@@ -11,19 +11,9 @@ import numpy as np
 from kernels.fusion import fuse_pair_depths
 from kernels.geometric.reference import default_k, k_pairs
 from kernels.optics import Sweep, max_abs_delta_sigma
+from pipeline.config.sections import DepthConfig, FusionConfig
 from pipeline.errors import InputError, optics_errors
-from pipeline.methods.base import StackContext
-from pipeline.store.sweeps import working_range
-
-
-@dataclass(frozen=True)
-class FusionParams:
-    bins: int = 32
-    min_confidence: float = 0.05
-
-    @classmethod
-    def from_config(cls, fus: dict[str, Any]) -> FusionParams:
-        return cls(int(fus["bins"]), float(fus["min_confidence"]))
+from pipeline.store.manifest import FocusSweep
 
 
 @dataclass(frozen=True)
@@ -38,13 +28,12 @@ class PairPlan:
     reach: float
 
     @classmethod
-    def of(cls, context: StackContext, depth_cfg: dict[str, Any], sweep: Sweep) -> PairPlan:
+    def of(cls, manifest: FocusSweep, depth: DepthConfig, sweep: Sweep) -> PairPlan:
         """From ``--depth-range`` (default: the manifest's working range) and ``--k``."""
-        n = context.shape[0]
-        depth_range = tuple(depth_cfg.get("depth_range") or working_range(context.manifest, sweep))
-        if not depth_range[0] < depth_range[1]:
-            raise InputError("--depth-range", f"inverted range {list(depth_range)}")
-        k = depth_cfg.get("k") or default_k(n)
+        n = manifest.n_frames
+        depth_range = (manifest.check_range(depth.depth_range, "--depth-range")
+                       if depth.depth_range else manifest.working_range(sweep))
+        k = depth.k or default_k(n)
         if not 1 <= k < n:
             raise InputError("--k", f"must be between 1 and {n - 1} for {n} frames, got {k}")
         pairs = tuple(k_pairs(n, k))
@@ -66,7 +55,7 @@ def fuse_pairs(
     sweep: Sweep,
     pairs: tuple[tuple[int, int], ...],
     depth_range: tuple[float, float],
-    fusion: FusionParams,
+    fusion: FusionConfig,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Each pair's Δσ ``(P, h, w)`` to depth (Eq. 29), then fused: ``(pair depths, pair
     confidences, depth, confidence)``. A pair's confidence is 0 where its depth is NaN."""

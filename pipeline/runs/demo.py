@@ -14,8 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.cli.options import backend_name
-from pipeline.config import load_pipeline_config
+from pipeline.config import PipelineConfig
 from pipeline.simulate.focus_stack import SimulationSpec, simulate
 from pipeline.stages.depth import run_depth
 from pipeline.stages.evaluate import depth_metrics, plot_column_profile
@@ -23,10 +22,10 @@ from pipeline.stages.export import write_array
 from pipeline.store.ingest import ingest
 from pipeline.store.layout import dfd_attrs, open_store
 from pipeline.surface.evaluate import surface_errors, true_surface
-from pipeline.surface.mesh import MeshOptions, run_mesh
+from pipeline.surface.mesh import run_mesh
 
 
-def run_demo(out: Path, backend: str | None = None) -> dict:
+def run_demo(out: Path, config: PipelineConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     dump, store = out / "dump", out / "stack.zarr"
     times = {}
@@ -39,8 +38,6 @@ def run_demo(out: Path, backend: str | None = None) -> dict:
     ingest(dump, store, overwrite=True)
     times["ingest"] = time.perf_counter() - t
 
-    config = load_pipeline_config()
-    config["depth"]["backend"] = backend_name(backend, config)
     t = time.perf_counter()
     summary = run_depth(store, config)
     times["depth"] = time.perf_counter() - t
@@ -54,7 +51,7 @@ def run_demo(out: Path, backend: str | None = None) -> dict:
     plot_column_profile(depth, truth, unit, out / "columns.png")
 
     t = time.perf_counter()
-    mesh_opts = MeshOptions.from_config(config.get("mesh", {}))
+    mesh_opts = config.mesh
     mesh = run_mesh(store, out / "surface.ply", mesh_opts, preview=out / "surface.png",
                     quiet=True)
     times["mesh"] = time.perf_counter() - t

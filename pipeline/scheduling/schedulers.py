@@ -21,13 +21,12 @@ from typing import Any
 import dask
 from dask.callbacks import Callback
 
+from pipeline.config.sections import ScheduleConfig
 from pipeline.errors import InputError
 from pipeline.progress import Progress
 
-SCHEDULERS = ("sync", "threads", "processes", "distributed")
-
-# Writes are aligned to chunks by construction (pipeline.store.layout checks it); should anything still
-# hand Dask irregular chunks to write, fail instead of silently rechunking.
+# Writes are aligned to chunks by construction (pipeline.store.layout checks it); should anything
+# still hand Dask irregular chunks to write, fail instead of silently rechunking.
 warnings.filterwarnings("error", message="The array uses irregular chunk sizes",
                         category=UserWarning)
 
@@ -49,22 +48,12 @@ class Scheduling:
     retries: int = 3
 
     @classmethod
-    def from_config(cls, cfg: dict[str, Any]) -> Scheduling:
-        scheduler = cfg.get("scheduler") or "sync"
-        if cfg.get("local_cluster") or cfg.get("address") or cfg.get("scheduler_file"):
-            scheduler = "distributed"
-        if scheduler not in SCHEDULERS:
-            raise InputError("--scheduler", f"must be one of {', '.join(SCHEDULERS)}, "
-                                            f"got {scheduler!r}")
-        workers = int(cfg.get("local_cluster") or cfg.get("workers") or 1)
-        if workers < 1:
-            raise InputError("--workers", f"must be >= 1, got {workers}")
-        given = [k for k in ("local_cluster", "address", "scheduler_file") if cfg.get(k)]
-        if len(given) > 1:
-            raise InputError("--" + given[1].replace("_", "-"),
-                             f"conflicts with --{given[0].replace('_', '-')}")
-        return cls(scheduler, workers, cfg.get("local_cluster"), cfg.get("address"),
-                   cfg.get("scheduler_file"), int(cfg.get("retries", 3)))
+    def from_config(cls, cfg: ScheduleConfig) -> Scheduling:
+        """A cluster address, scheduler file or local cluster means ``distributed``."""
+        distributed = cfg.local_cluster or cfg.address or cfg.scheduler_file
+        return cls("distributed" if distributed else cfg.scheduler,
+                   cfg.local_cluster or cfg.workers, cfg.local_cluster, cfg.address,
+                   cfg.scheduler_file, cfg.retries)
 
     def kernel_threads(self, requested: int | None, serialised: bool = False) -> int:
         """Threads per kernel call: ``requested``, or the cores each concurrent call can have.

@@ -26,41 +26,36 @@ from typing import Any
 
 import numpy as np
 
-from kernels.aif import AifParams, fuse_argmax, fuse_pick, fuse_sparse
-from kernels.focus import FocusParams, depth_from_focus
+from kernels.aif import fuse_argmax, fuse_pick, fuse_sparse
+from kernels.focus import depth_from_focus
 from kernels.noise import stack_noise_sigma
 from pipeline import __version__
+from pipeline.config import PipelineConfig
 from pipeline.errors import InputError
 from pipeline.methods.base import intensity_scale
-from pipeline.methods.dff import focus_positions
 from pipeline.progress import Progress
 from pipeline.stages.depth import input_array, input_provenance
-from pipeline.store.layout import OutputSpec, StagedOutputs, dfd_attrs, open_store, update_dfd_attrs
+from pipeline.store.layout import (
+    OutputSpec,
+    StagedOutputs,
+    dfd_attrs,
+    open_store,
+    stack_manifest,
+    update_dfd_attrs,
+)
+from pipeline.store.manifest import FocusSweep
 
 METHODS = ("sr", "pick", "argmax")
 
 
-def _params(config: dict[str, Any]) -> tuple[AifParams, float]:
-    cfg = dict(config.get("aif", {}))
-    blend = float(cfg.pop("blend_sigma", 1.5))
-    try:
-        return AifParams(**{k: v for k, v in cfg.items()
-                            if k in AifParams.__dataclass_fields__}), blend
-    except (TypeError, ValueError) as e:
-        raise InputError("aif", str(e)) from None
-
-
-def focus_index(lum: np.ndarray, manifest: dict[str, Any], config: dict[str, Any]
-                ) -> np.ndarray:
+def focus_index(lum: np.ndarray, manifest: FocusSweep, config: PipelineConfig) -> np.ndarray:
     """The depth-from-focus frame index of every pixel (also where its confidence is low)."""
-    dff = {k: v for k, v in config.get("dff", {}).items()
-           if k in FocusParams.__dataclass_fields__}
-    peak = depth_from_focus(lum, focus_positions(manifest), FocusParams(**dff),
+    peak = depth_from_focus(lum, manifest.focus_positions(), config.dff.params(),
                             stack_noise_sigma(lum))
     return peak.index.astype(np.float32)
 
 
-def run_aif(store: str | Path, config: dict[str, Any], method: str = "sr",
+def run_aif(store: str | Path, config: PipelineConfig, method: str = "sr",
             quiet: bool = False) -> dict[str, Any]:
     """Fuse the stack of ``store`` into ``aif`` by ``method``."""
     if method not in METHODS:
@@ -68,10 +63,8 @@ def run_aif(store: str | Path, config: dict[str, Any], method: str = "sr",
                                      f"(known: {', '.join(METHODS)})")
     store = Path(store)
     group = open_store(store)
-    meta = dfd_attrs(group)
-    params, blend = _params(config)
-    source = input_array(group, config.get("aif", {}).get("input",
-                                                         config["depth"].get("input", "auto")))
+    params, blend = config.aif.params(), config.aif.blend_sigma
+    source = input_array(group, config.aif.input or config.depth.input)
     color_name = {"registered": "registered_color", "frames": "color"}[source]
     frames = group[source]
     progress = Progress("aif", 2, "steps", quiet)
@@ -82,11 +75,14 @@ def run_aif(store: str | Path, config: dict[str, Any], method: str = "sr",
     color = (np.asarray(group[color_name][...]).astype(np.float32) * scale
              if color_name in group else None)
     index = None
-    threads = config["depth"].get("threads")
+    threads = config.depth.threads
     if method == "sr":
         fused = fuse_sparse(lum, params, color, threads)
     elif method == "pick":
-        index = focus_index(lum, meta["manifest"], config)
+        manifest = stack_manifest(group)
+        if not isinstance(manifest, FocusSweep):
+            raise InputError("--method", "pick needs a focus sweep")
+        index = focus_index(lum, manifest, config)
         fused = fuse_pick(lum, index, blend, color)
     else:
         fused, picked = fuse_argmax(lum, color)

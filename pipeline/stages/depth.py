@@ -20,17 +20,16 @@ from typing import Any
 import numpy as np
 import zarr
 
-from kernels import get_backend
+from kernels import BackendSpec, BackendUnavailable, get_backend
 from pipeline import __version__
+from pipeline.config import PipelineConfig
 from pipeline.errors import InputError
-from pipeline.methods import MethodPlan, get_method, resolve_method_name
+from pipeline.methods import MethodPlan, get_method
 from pipeline.methods.base import StackContext
 from pipeline.progress import Progress
 from pipeline.scheduling.schedulers import Scheduling, run_tasks
 from pipeline.scheduling.tiles import TileGrid
-from pipeline.store.layout import STAGING, StagedOutputs, dfd_attrs, open_store
-
-INPUTS = ("auto", "frames", "registered")
+from pipeline.store.layout import STAGING, StagedOutputs, open_store, stack_manifest
 
 
 @cache
@@ -41,8 +40,6 @@ def _frames(store: str, name: str = "frames") -> zarr.Array:
 
 def input_array(group: zarr.Group, choice: str = "auto") -> str:
     """``registered`` when present (or asked for), else ``frames``."""
-    if choice not in INPUTS:
-        raise InputError("depth.input", f"must be one of {', '.join(INPUTS)}, got {choice!r}")
     if choice == "registered" and "registered" not in group:
         raise InputError("registered", "no such array in the store; run `dfd register` first")
     if choice == "auto":
@@ -63,12 +60,24 @@ def input_provenance(group: zarr.Group, name: str) -> dict[str, Any]:
 class BackendSetup:
     """Start a backend in a worker process before its first tile (cached thereafter)."""
 
-    backend: str
-    threads: int | None
-    device: str | None = None
+    backend: BackendSpec
 
     def __call__(self) -> None:
-        get_backend(self.backend, self.threads, self.device).describe()
+        get_backend(self.backend).describe()
+
+
+def start_backend(spec: BackendSpec, scheduling: Scheduling) -> BackendSpec:
+    """The backend a run uses, started here: ``auto`` resolved, kernel threads set.
+
+    A backend or device that cannot start is an InputError: the user asked for it.
+    """
+    try:
+        backend = get_backend(spec)
+        backend.describe()
+    except BackendUnavailable as e:
+        raise InputError("--device" if spec.device else "backend", str(e)) from None
+    threads = scheduling.kernel_threads(spec.threads, backend.serialised)
+    return backend.spec.with_threads(threads)
 
 
 @dataclass(frozen=True)
@@ -92,32 +101,29 @@ class TileJob:
 
 def run_depth(
     store: str | Path,
-    config: dict[str, Any],
+    config: PipelineConfig,
     resume: bool = False,
     quiet: bool = False,
 ) -> dict[str, Any]:
     """Compute ``depth`` and ``confidence`` (and the method's intermediates) for a store."""
     store = Path(store)
     group = open_store(store)
-    meta = dfd_attrs(group)
-    scheduling = Scheduling.from_config(config.get("schedule", {}))
-    depth_cfg = dict(config["depth"])
-    backend = get_backend(depth_cfg.get("backend", "auto"), None, depth_cfg.get("device"))
-    depth_cfg["backend"] = backend.name  # "auto" resolved: stores record what ran
-    depth_cfg["threads"] = scheduling.kernel_threads(depth_cfg.get("threads"), backend.serialised)
-    config = {**config, "depth": depth_cfg}
-    source = input_array(group, depth_cfg.get("input", "auto"))
+    manifest = stack_manifest(group)
+    scheduling = Scheduling.from_config(config.schedule)
+    backend = start_backend(config.depth.backend_spec(), scheduling)
+    source = input_array(group, config.depth.input)
     frames = group[source]
-    method = get_method(resolve_method_name(depth_cfg.get("method"), meta["manifest"],
-                                            depth_cfg.get("blur_slope")))
-    plan = method.plan(StackContext(frames, meta["manifest"], meta["depth_unit"]), config)
+    name = config.depth.method
+    method = get_method(manifest.default_method(config.depth.blur_slope)
+                        if name == "auto" else name)
+    plan = method.plan(StackContext(frames, manifest), config, backend)
     grid_info = input_provenance(group, source)
 
     _, h, w = frames.shape
     chunk = int(frames.chunks[-1])
     grid = TileGrid(h, w, plan.tile or chunk, plan.halo)
     run_info = {"method": method.name, "parameters": plan.parameters,
-                "backend": depth_cfg["backend"], "shape": [h, w], "tile": plan.tile or chunk,
+                "backend": backend.name, "shape": [h, w], "tile": plan.tile or chunk,
                 **grid_info}
     progress = Progress("depth", 0, quiet=quiet)
     if not resume and (store / STAGING / "depth").exists():
@@ -130,17 +136,16 @@ def run_depth(
         progress.note(f"resuming: {len(done)} of {len(grid)} tiles already done")
     start = time.perf_counter()
     run_tasks(TileJob(str(store), source, grid, plan, staged), todo, scheduling, progress,
-              setup=BackendSetup(depth_cfg["backend"], depth_cfg["threads"],
-                                 depth_cfg.get("device")))
+              setup=BackendSetup(backend))
     elapsed = time.perf_counter() - start
     provenance = {
-        "method": method.name, "backend": depth_cfg["backend"], "version": __version__,
+        "method": method.name, "backend": backend.name, "version": __version__,
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
         "depth_unit": plan.depth_unit, "parameters": _jsonable(plan.parameters),
         **_jsonable(grid_info),
     }
     staged.finalize(len(grid), provenance)
-    return {"store": str(store), "method": method.name, "backend": depth_cfg["backend"],
+    return {"store": str(store), "method": method.name, "backend": backend.name,
             "tiles": len(grid),
             "computed_tiles": len(todo), "seconds": elapsed, "depth_unit": plan.depth_unit}
 

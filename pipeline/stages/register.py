@@ -32,42 +32,28 @@ import cv2
 import numpy as np
 
 from kernels.registration import (
-    RegistrationParams,
     common_crop,
     register_stack,
     registered_frame,
 )
 from pipeline import __version__
+from pipeline.config import PipelineConfig
 from pipeline.errors import InputError
 from pipeline.methods.base import intensity_scale
 from pipeline.progress import Progress
 from pipeline.store.layout import OutputSpec, StagedOutputs, open_store
 
 
-def registration_params(config: dict[str, Any]) -> tuple[RegistrationParams, tuple[int, ...]]:
-    cfg = dict(config.get("register", {}))
-    separations = tuple(int(s) for s in cfg.pop("separations", (1, 2, 4)))
-    cfg.pop("reference", None)
-    try:
-        params = RegistrationParams(**{k: v for k, v in cfg.items()
-                                       if k in RegistrationParams.__dataclass_fields__})
-    except (TypeError, ValueError) as e:
-        raise InputError("register", str(e)) from None
-    if not separations or min(separations) < 1 or 1 not in separations:
-        raise InputError("register.separations", "must include 1 and only positive steps")
-    return params, separations
-
-
-def run_register(store: str | Path, config: dict[str, Any], quiet: bool = False
+def run_register(store: str | Path, config: PipelineConfig, quiet: bool = False
                  ) -> dict[str, Any]:
     """Estimate the transforms, warp and crop every frame, write ``registered``."""
     store = Path(store)
     group = open_store(store)
     frames = group["frames"]
     n, h, w = frames.shape
-    params, separations = registration_params(config)
-    reference = config.get("register", {}).get("reference")
-    if reference is not None and not (isinstance(reference, int) and 0 <= reference < n):
+    params, separations = config.register.params(), config.register.separations
+    reference = config.register.reference
+    if reference is not None and not 0 <= reference < n:
         raise InputError("register.reference", f"must be a frame index in [0, {n - 1}]")
     progress = Progress("register", 3, "steps", quiet)
     start = time.perf_counter()

@@ -7,7 +7,6 @@ file or manifest field, before anything is written.
 from __future__ import annotations
 
 import json
-import math
 import re
 import warnings
 import xml.etree.ElementTree as ET
@@ -21,9 +20,9 @@ from numpy.typing import NDArray
 from PIL import Image, ImageOps
 
 from pipeline.errors import InputError
+from pipeline.store.manifest import FORMAT, Manifest, parse_manifest
 
 MANIFEST = "acquisition.json"
-FORMAT = "dfd-acquisition/1"
 IMAGE_SUFFIXES = {".tif", ".tiff", ".png", ".jpg", ".jpeg"}
 LUMA = np.array([0.299, 0.587, 0.114])  # ITU-R BT.601, as OpenCV's RGB2GRAY
 
@@ -41,7 +40,7 @@ class Acquisition:
     """A validated dump. Frames are read one at a time with :meth:`read_frame`."""
 
     source: Path
-    manifest: dict[str, Any]
+    manifest: Manifest
     files: list[Path] = field(default_factory=list)
     multipage: Path | None = None
     shape: tuple[int, int] = (0, 0)
@@ -51,7 +50,7 @@ class Acquisition:
 
     @property
     def n_frames(self) -> int:
-        return len(self.manifest["frames"])
+        return self.manifest.n_frames
 
     def read_frame(self, k: int) -> tuple[NDArray, NDArray | None]:
         """Frame ``k`` as ``(luminance, colour or None)``, both in the file's own dtype."""
@@ -118,90 +117,6 @@ def split_color(data: NDArray, where: str) -> tuple[NDArray, NDArray | None]:
         info = np.iinfo(data.dtype)
         lum = np.clip(np.rint(lum), info.min, info.max)
     return lum.astype(data.dtype), rgb
-
-
-def _number(value: Any, where: str, positive: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise InputError(where, f"must be a number, got {value!r}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise InputError(where, f"must be finite, got {value!r}")
-    if positive and value <= 0:
-        raise InputError(where, f"must be positive, got {value!r}")
-    return value
-
-
-def _range(value: Any, where: str, positive: bool) -> list[float]:
-    if not isinstance(value, list | tuple) or len(value) != 2:
-        raise InputError(where, f"must be [min, max], got {value!r}")
-    lo, hi = (_number(v, f"{where}[{i}]", positive) for i, v in enumerate(value))
-    if not lo < hi:
-        raise InputError(where, f"inverted or empty range [{lo}, {hi}]: min must be < max")
-    return [lo, hi]
-
-
-def _strictly_monotonic(values: list[float], key: str) -> None:
-    steps = np.diff(values)
-    for k, step in enumerate(steps):
-        if step == 0:
-            raise InputError(f"frames[{k + 1}].{key}", f"repeats frames[{k}] ({values[k]})")
-    if np.any(steps > 0) and np.any(steps < 0):
-        k = int(np.argmax(np.sign(steps) != np.sign(steps[0]))) + 1
-        raise InputError(f"frames[{k}].{key}", "focus settings are not monotonic")
-
-
-def validate_manifest(manifest: Any, where: str = MANIFEST) -> dict[str, Any]:
-    """Check a manifest and fill its defaults. Unknown keys are kept as they are."""
-    if not isinstance(manifest, dict):
-        raise InputError(where, "must be a JSON object")
-    m = dict(manifest)
-    fmt = m.setdefault("format", FORMAT)
-    if fmt != FORMAT:
-        raise InputError(f"{where}: format", f"unsupported format {fmt!r} (expected {FORMAT!r})")
-    frames = m.get("frames")
-    if not isinstance(frames, list) or not frames:
-        raise InputError(f"{where}: frames", "must be a non-empty list")
-    if len(frames) < 2:
-        raise InputError(f"{where}: frames", "a defocus stack needs at least two frames")
-    sweep = m.setdefault(
-        "sweep", "image_distance" if "image_distance_mm" in frames[0] else "stage"
-    )
-    if sweep not in ("image_distance", "stage"):
-        raise InputError(f"{where}: sweep", f"must be 'image_distance' or 'stage', got {sweep!r}")
-    key = "image_distance_mm" if sweep == "image_distance" else "stage_z"
-    for k, fr in enumerate(frames):
-        if not isinstance(fr, dict) or not isinstance(fr.get("file"), str):
-            raise InputError(f"{where}: frames[{k}].file", "missing or not a string")
-        if key not in fr:
-            raise InputError(f"{where}: frames[{k}].{key}", f"missing (sweep is {sweep!r})")
-        fr[key] = _number(fr[key], f"{where}: frames[{k}].{key}", positive=(key != "stage_z"))
-    _strictly_monotonic([fr[key] for fr in frames], key)
-
-    optics = m.get("optics")
-    if sweep == "image_distance" and not isinstance(optics, dict):
-        raise InputError(f"{where}: optics", "required for an image-distance sweep")
-    if isinstance(optics, dict):
-        for name in ("focal_length_mm", "lens_radius_mm", "rho_px_per_mm"):
-            if sweep == "image_distance" or name in optics:
-                optics[name] = _number(optics.get(name), f"{where}: optics.{name}", True)
-        for name in ("pixel_size_mm", "magnification"):
-            if name in optics:
-                optics[name] = _number(optics[name], f"{where}: optics.{name}", True)
-    elif optics is not None:
-        raise InputError(f"{where}: optics", "must be an object")
-
-    if sweep == "image_distance":
-        if "depth_range_mm" in m:
-            m["depth_range_mm"] = _range(m["depth_range_mm"], f"{where}: depth_range_mm", True)
-    else:
-        m.setdefault("z_unit", "frame")
-        if not isinstance(m["z_unit"], str):
-            raise InputError(f"{where}: z_unit", "must be a string")
-        if "z_range" in m:
-            m["z_range"] = _range(m["z_range"], f"{where}: z_range", False)
-        if "blur_slope_px" in m:
-            m["blur_slope_px"] = _number(m["blur_slope_px"], f"{where}: blur_slope_px", True)
-    return m
 
 
 def _load_manifest(path: Path) -> dict[str, Any]:
@@ -290,12 +205,12 @@ def open_dump(path: str | Path) -> Acquisition:
         return _finish(Acquisition(path, *_multipage(path)))
     manifest_path = path / MANIFEST
     if manifest_path.exists():
-        manifest = validate_manifest(_load_manifest(manifest_path), str(manifest_path))
+        manifest = parse_manifest(_load_manifest(manifest_path), str(manifest_path))
         files = []
-        for k, fr in enumerate(manifest["frames"]):
-            f = path / fr["file"]
+        for k, name in enumerate(manifest.files):
+            f = path / name
             if not f.is_file():
-                raise InputError(f"{manifest_path}: frames[{k}].file", f"{fr['file']} not found")
+                raise InputError(f"{manifest_path}: frames[{k}].file", f"{name} not found")
             files.append(f)
         return _finish(Acquisition(path, manifest, files))
     files, skipped = _image_files(path)
@@ -303,7 +218,7 @@ def open_dump(path: str | Path) -> Acquisition:
         raise InputError(str(path), f"empty dump: no {MANIFEST} and no image files")
     if len(files) == 1 and files[0].suffix.lower() in (".tif", ".tiff"):
         return _finish(Acquisition(path, *_multipage(files[0])))
-    manifest = validate_manifest(
+    manifest = parse_manifest(
         {"sweep": "stage", "z_unit": "frame",
          "frames": [{"file": f.name, "stage_z": float(k)} for k, f in enumerate(files)]},
         str(path),
@@ -311,9 +226,9 @@ def open_dump(path: str | Path) -> Acquisition:
     return _finish(Acquisition(path, manifest, files, skipped=skipped))
 
 
-def _multipage(path: Path) -> tuple[dict[str, Any], list[Path], Path]:
+def _multipage(path: Path) -> tuple[Manifest, list[Path], Path]:
     manifest, *_ = _multipage_manifest(path)
-    return validate_manifest(manifest, str(path)), [], path
+    return parse_manifest(manifest, str(path)), [], path
 
 
 def _finish(acq: Acquisition) -> Acquisition:

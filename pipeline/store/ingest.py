@@ -17,31 +17,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import zarr
 
 from pipeline.errors import InputError
 from pipeline.progress import Progress
 from pipeline.store import layout as st
 from pipeline.store.dump import MANIFEST, Acquisition, open_dump
-
-
-def depth_unit(manifest: dict[str, Any]) -> str:
-    return "mm" if manifest["sweep"] == "image_distance" else manifest.get("z_unit", "frame")
-
-
-def _z_scale(manifest: dict[str, Any]) -> tuple[float, str]:
-    key = "image_distance_mm" if manifest["sweep"] == "image_distance" else "stage_z"
-    values = [fr[key] for fr in manifest["frames"]]
-    step = float(np.mean(np.abs(np.diff(values)))) if len(values) > 1 else 1.0
-    return step, ("mm" if key == "image_distance_mm" else manifest.get("z_unit", "frame"))
-
-
-def _yx_scale(manifest: dict[str, Any]) -> tuple[float | None, str | None]:
-    optics = manifest.get("optics") or {}
-    if "pixel_size_mm" in optics:
-        return optics["pixel_size_mm"] / optics.get("magnification", 1.0), "mm"
-    return None, None
+from pipeline.store.manifest import Manifest, parse_manifest
 
 
 class StoreWriter:
@@ -76,7 +58,7 @@ class StoreWriter:
             self.staging["color"][k] = color
         self.arrived.add(k)
 
-    def finish(self, acq: Acquisition, manifest: dict[str, Any] | None = None,
+    def finish(self, acq: Acquisition, manifest: Manifest | None = None,
                n_frames: int | None = None, extra: dict[str, Any] | None = None) -> Path:
         """Copy the first ``n_frames`` staged frames into place, write metadata, commit."""
         assert self.staging is not None
@@ -95,12 +77,14 @@ class StoreWriter:
                 dst[:, band] = src[:n, band]
         shutil.rmtree(self.partial / st.STAGING)
         manifest = manifest or acq.manifest
-        self.group.attrs["ome"] = st.ome_metadata(*_z_scale(manifest), *_yx_scale(manifest))
+        pixel = manifest.optics.object_pixel_mm() if manifest.optics else None
+        self.group.attrs["ome"] = st.ome_metadata(*manifest.z_scale(), pixel,
+                                                  None if pixel is None else "mm")
         self.group.attrs["dfd"] = {
             "format": st.FORMAT,
-            "manifest": manifest,
+            "manifest": manifest.to_json(),
             "source": str(acq.source),
-            "depth_unit": depth_unit(manifest),
+            "depth_unit": manifest.depth_unit,
             "frames": {"luminance": "BT.601" if acq.is_color else "as acquired",
                        "dtype": str(acq.dtype)},
             "arrays": {},
@@ -209,8 +193,7 @@ def ingest_watch(dump: str | Path, store: str | Path, overwrite: bool = False,
             writer.abandon()
             progress.note("interrupted before two frames arrived; no store written")
             raise
-        manifest = dict(acq.manifest, frames=acq.manifest["frames"][:n])
-        writer.finish(acq, manifest, n, {"acquisition_incomplete": {
+        writer.finish(acq, acq.manifest.first_frames(n), n, {"acquisition_incomplete": {
             "frames_received": n, "frames_expected": acq.n_frames}})
         progress.note(f"interrupted: {store} holds frames 0-{n - 1} of {acq.n_frames}")
         raise
@@ -222,10 +205,10 @@ def ingest_watch(dump: str | Path, store: str | Path, overwrite: bool = False,
 
 def _open_growing(dump: Path) -> Acquisition:
     """The dump's manifest before its frames exist: validate it, defer the image checks."""
-    from pipeline.store.dump import _load_manifest, validate_manifest
+    from pipeline.store.dump import _load_manifest
 
-    manifest = validate_manifest(_load_manifest(dump / MANIFEST), str(dump / MANIFEST))
-    files = [dump / fr["file"] for fr in manifest["frames"]]
+    manifest = parse_manifest(_load_manifest(dump / MANIFEST), str(dump / MANIFEST))
+    files = [dump / name for name in manifest.files]
     return Acquisition(dump, manifest, files, shape=(0, 0))
 
 

@@ -29,6 +29,7 @@ import numpy as np
 import zarr
 
 from pipeline.errors import InputError
+from pipeline.store.manifest import Manifest, parse_manifest
 
 FORMAT = "dfd-store/1"
 TILE = 512
@@ -109,6 +110,11 @@ def open_store(path: str | Path, mode: str = "r") -> zarr.Group:
 
 def dfd_attrs(group: zarr.Group) -> dict[str, Any]:
     return dict(group.attrs["dfd"])
+
+
+def stack_manifest(group: zarr.Group) -> Manifest:
+    """The typed manifest a store was ingested with."""
+    return parse_manifest(dfd_attrs(group)["manifest"], f"{group.store} manifest")
 
 
 def update_dfd_attrs(group: zarr.Group, **changes: Any) -> None:

@@ -1,10 +1,10 @@
 """How far a surface is from the truth: distances from mesh vertices to the true surface.
 
 The true surface is the regular-grid mesh of the ground-truth depth at full resolution, in the
-same coordinates :func:`pipeline.surface.mesh.run_mesh` writes (same lateral scale, height reference and
-z scale), with every quad triangulated: at a step it has the vertical wall a real staircase has,
-so a vertex halfway up a smeared step is judged by its distance to that wall, not to a
-terrace. Distances are exact point-to-triangle distances (Open3D's ``RaycastingScene``).
+same coordinates :func:`pipeline.surface.mesh.run_mesh` writes (same lateral scale, height
+reference and z scale), with every quad triangulated: at a step it has the vertical wall a real
+staircase has, so a vertex halfway up a smeared step is judged by its distance to that wall, not
+to a terrace. Distances are exact point-to-triangle distances (Open3D's ``RaycastingScene``).
 """
 
 from __future__ import annotations
@@ -16,16 +16,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from kernels import surface as sf
-from pipeline.store.layout import dfd_attrs, open_store
-from pipeline.surface.mesh import MeshOptions, calibration
+from pipeline.store.layout import open_store, stack_manifest
+from pipeline.surface.mesh import MeshOptions, calibration, surface_kind
 
 
 def true_surface(truth_depth: NDArray, store: str | Path, opts: MeshOptions,
                  reference: float) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Vertices and faces of the ground-truth surface in the mesh's coordinates."""
-    meta = dfd_attrs(open_store(store))
-    cal = calibration(meta, opts)
-    height, _ = sf.height_from_depth(truth_depth, meta["manifest"]["sweep"], reference,
+    manifest = stack_manifest(open_store(store))
+    cal = calibration(manifest, opts)
+    height, _ = sf.height_from_depth(truth_depth, surface_kind(manifest), reference,
                                      cal.z_scale, opts.z_sign)
     points, _ = sf.grid_points(height, cal.scale)
     faces = sf.grid_faces(np.isfinite(height))

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -31,16 +31,15 @@ import zarr
 from numpy.typing import NDArray
 
 from kernels import surface as sf
-from kernels.optics import OpticsError, object_pixel_size_mm
-from pipeline.errors import InputError, optics_errors
+from kernels.optics import OpticsError
+from pipeline.config.sections import MeshOptions
+from pipeline.errors import InputError
 from pipeline.progress import Progress
-from pipeline.store.layout import dfd_attrs, open_store, require_array
+from pipeline.store.layout import open_store, require_array, stack_manifest
+from pipeline.store.manifest import FocusSweep, Manifest
 from pipeline.surface.grid import GridMeshSource, band_count
 from pipeline.surface.mesh_io import MeshData, MeshSource, check_suffix, write_surface
 
-MODES = ("delaunay", "grid", "ball-pivot", "poisson")
-SMOOTHING = ("none", "median", "gaussian")
-OUTLIER_METHODS = ("grid", "points")
 # Qhull needs about 1 kB per point; beyond this, --mode grid is the way to full resolution.
 DELAUNAY_MAX_POINTS = 4_000_000
 # Ball pivoting joins samples of one image row into upright slivers (folds, no area seen from
@@ -49,107 +48,6 @@ SLIVER_DEG = 89.5
 # The preview renders at most this many triangles (a coarser grid mesh beyond).
 PREVIEW_MAX_TRIANGLES = 400_000
 Z_UNITS_MM = {"mm": 1.0, "um": 1e-3, "µm": 1e-3, "micrometer": 1e-3, "nm": 1e-6, "m": 1e3}
-
-
-@dataclass
-class MeshOptions:
-    """Everything ``dfd mesh`` can be told; the ``[mesh]`` table of the pipeline config."""
-
-    mode: str = "delaunay"
-    max_triangles: int = 200_000
-    step: int = 0
-    voxel: float = 0.0
-    points: bool = False
-    min_confidence: float = 0.25
-    outliers: bool = True
-    outlier_method: str = "grid"
-    outlier_threshold: float = 4.0
-    outlier_min_neighbors: int = 2
-    outlier_neighbors: int = 8
-    outlier_std_ratio: float = 2.0
-    outlier_radius: float = 2.12
-    smooth: str = "none"
-    smooth_size: int = 3
-    smooth_sigma: float = 1.0
-    max_slope_deg: float = 80.0
-    jump_ratio: float = 5.0
-    max_jump: float = 0.0
-    max_gap: float = 2.0
-    lateral_scale: float = 0.0
-    z_scale: float = 0.0
-    z_sign: int = 1
-    poisson_depth: int = 9
-    density_quantile: float = 0.05
-    preview_width: int = 1280
-    preview_height: int = 960
-    preview_azimuth: float = 30.0
-    preview_elevation: float = 35.0
-    z_exaggeration: str = "auto"
-
-    @classmethod
-    def from_config(cls, table: dict[str, Any]) -> MeshOptions:
-        known = {f.name: f for f in fields(cls)}
-        unknown = sorted(set(table) - set(known))
-        if unknown:
-            raise InputError(f"mesh.{unknown[0]}", "unknown mesh option")
-        out = cls()
-        for name, value in table.items():
-            target = type(getattr(out, name))
-            try:
-                value = target(value) if target is not bool else _as_bool(name, value)
-            except (TypeError, ValueError):
-                raise InputError(f"mesh.{name}", f"expected {target.__name__}, "
-                                                 f"got {value!r}") from None
-            setattr(out, name, value)
-        out.validate()
-        return out
-
-    def validate(self) -> None:
-        def bad(name: str, why: str) -> InputError:
-            return InputError(f"--{name.replace('_', '-')}", why)
-
-        if self.mode not in MODES:
-            raise bad("mode", f"unknown mode {self.mode!r} (known: {', '.join(MODES)})")
-        if self.smooth not in SMOOTHING:
-            raise bad("smooth", f"must be one of {', '.join(SMOOTHING)}")
-        if self.smooth == "median" and (self.smooth_size < 1 or self.smooth_size % 2 == 0):
-            raise bad("smooth_size", "must be an odd number >= 1")
-        if not 0.0 <= self.min_confidence <= 1.0:
-            raise bad("min_confidence", "must be in [0, 1]")
-        for name in ("max_triangles", "step", "voxel", "lateral_scale", "z_scale", "max_jump",
-                     "smooth_sigma", "max_gap", "jump_ratio"):
-            if not getattr(self, name) >= 0:
-                raise bad(name, "must be >= 0 (0: not set)")
-        if not 0.0 <= self.max_slope_deg < 90.0:
-            raise bad("max_slope_deg", "must be in [0, 90) degrees (0: off)")
-        if self.z_sign not in (1, -1):
-            raise bad("z_sign", "must be 1 or -1")
-        if not 0.0 <= self.density_quantile < 1.0:
-            raise bad("density_quantile", "must be in [0, 1)")
-        if self.outlier_method not in OUTLIER_METHODS:
-            raise bad("outlier_method", f"must be one of {', '.join(OUTLIER_METHODS)}")
-        if self.outlier_neighbors < 2:
-            raise bad("outlier_neighbors", "must be >= 2")
-        for name in ("outlier_threshold", "outlier_std_ratio", "outlier_radius"):
-            if not getattr(self, name) > 0:
-                raise bad(name, "must be > 0")
-        if self.preview_width < 16 or self.preview_height < 16:
-            raise bad("preview_width", "a preview needs at least 16 × 16 pixels")
-        if self.z_exaggeration != "auto":
-            try:
-                ok = float(self.z_exaggeration) > 0
-            except ValueError:
-                ok = False
-            if not ok:
-                raise bad("z_exaggeration", "must be 'auto' or a positive number")
-
-
-def _as_bool(name: str, value: Any) -> bool:
-    if isinstance(value, bool):
-        return value
-    if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
-        return value.lower() in ("true", "1", "yes")
-    raise InputError(f"mesh.{name}", f"expected true or false, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -172,33 +70,33 @@ class Calibration:
         return "mm" if self.metric else f"x, y in {self.lateral_unit}; z in {self.z_unit}"
 
 
-def calibration(meta: dict[str, Any], opts: MeshOptions) -> Calibration:
+def calibration(manifest: Manifest, opts: MeshOptions) -> Calibration:
     """Lateral and vertical scales from the options, else the manifest."""
-    manifest = meta["manifest"]
-    optics = manifest.get("optics") or {}
+    pixel = manifest.optics.object_pixel_mm() if manifest.optics else None
     if opts.lateral_scale > 0:
         scale, lateral_unit = opts.lateral_scale, "mm"
-    elif "pixel_size_mm" in optics:
-        with optics_errors():
-            scale = object_pixel_size_mm(optics["pixel_size_mm"],
-                                         optics.get("magnification", 1.0))
-        lateral_unit = "mm"
+    elif pixel is not None:
+        scale, lateral_unit = pixel, "mm"
     else:
         scale, lateral_unit = 1.0, "px"
-    unit = meta.get("depth_unit", "mm")
+    unit = manifest.depth_unit
     if opts.z_scale > 0:
         z_scale, z_unit = opts.z_scale, "mm"
     elif unit in Z_UNITS_MM:
         z_scale, z_unit = Z_UNITS_MM[unit], "mm"
     else:
         z_scale, z_unit = 1.0, unit
-    if manifest["sweep"] == "image_distance":
-        rng = manifest.get("depth_range_mm")
+    rng = manifest.declared_range
+    if manifest.depth_is_distance:
         reference = float(rng[1]) if rng else None
     else:
-        rng = manifest.get("z_range")
         reference = float(min(opts.z_sign * rng[0], opts.z_sign * rng[1])) if rng else None
     return Calibration(scale, lateral_unit, z_scale, z_unit, reference)
+
+
+def surface_kind(manifest: Manifest) -> str:
+    """How :func:`kernels.surface.height_from_depth` reads this store's depth."""
+    return "image_distance" if manifest.depth_is_distance else "stage"
 
 
 # --- colour ---------------------------------------------------------------------------------
@@ -217,19 +115,17 @@ def display_uint8(image: NDArray) -> NDArray[np.uint8]:
     return np.repeat(out, 3, axis=-1) if out.shape[-1] == 1 else out
 
 
-def focus_positions(manifest: dict[str, Any]) -> NDArray[np.float64] | None:
+def focus_positions(manifest: Manifest) -> NDArray[np.float64] | None:
     """Where each frame is in focus, in the depth's unit; None when the optics cannot say."""
-    from pipeline.store.sweeps import sweep_from_manifest
-
+    if not isinstance(manifest, FocusSweep):
+        return None
     try:
-        if manifest["sweep"] == "stage":
-            return np.asarray([f["stage_z"] for f in manifest["frames"]], np.float64)
-        return sweep_from_manifest(manifest).focus_depths()
-    except (InputError, OpticsError, KeyError, TypeError):
+        return manifest.focus_depths()
+    except (InputError, OpticsError):
         return None
 
 
-def surface_texture(group: zarr.Group, depth: NDArray, manifest: dict[str, Any],
+def surface_texture(group: zarr.Group, depth: NDArray, manifest: Manifest,
                     band: int = 512) -> tuple[NDArray[np.uint8], str]:
     """The colour image a surface is textured with, and what it is."""
     if "aif" in group:
@@ -435,7 +331,7 @@ def run_mesh(store: str | Path, out: str | Path, opts: MeshOptions,
 
     out = Path(out)
     if out.suffix.lower() == ".pcd":
-        opts.points = True
+        opts = replace(opts, points=True)
     check_suffix(out, opts.points)
     if preview is not None and Path(preview).suffix.lower() != ".png":
         raise InputError(str(preview), "a preview is written as .png")
@@ -449,7 +345,7 @@ def run_mesh(store: str | Path, out: str | Path, opts: MeshOptions,
         return now
 
     group = open_store(store)
-    meta = dfd_attrs(group)
+    manifest = stack_manifest(group)
     depth = np.asarray(require_array(group, "depth")[...], np.float32)
     if depth.ndim != 2:
         raise InputError("depth", f"expected a 2-D array, got shape {depth.shape}")
@@ -459,11 +355,11 @@ def run_mesh(store: str | Path, out: str | Path, opts: MeshOptions,
         if confidence.shape != depth.shape:
             raise InputError("confidence", f"shape {confidence.shape} differs from depth "
                                            f"{depth.shape}")
-    cal = calibration(meta, opts)
+    cal = calibration(manifest, opts)
     if not cal.metric:
         progress.note(f"uncalibrated stack: {cal.units} (give --lateral-scale MM_PER_PX"
                       + (" and --z-scale MM_PER_UNIT" if cal.z_unit != "mm" else "") + ")")
-    height, reference = sf.height_from_depth(depth, meta["manifest"]["sweep"], cal.reference,
+    height, reference = sf.height_from_depth(depth, surface_kind(manifest), cal.reference,
                                              cal.z_scale, opts.z_sign)
     t = lap("read", start)
     filt = filter_height(height, confidence, opts, cal.scale)
@@ -473,7 +369,7 @@ def run_mesh(store: str | Path, out: str | Path, opts: MeshOptions,
                                   "outlier filter); lower --min-confidence or run "
                                   "`dfd depth` again")
     t = lap("filter", t)
-    texture, texture_source = surface_texture(group, depth, meta["manifest"])
+    texture, texture_source = surface_texture(group, depth, manifest)
     t = lap("texture", t)
     step = choose_step(filt.n_kept, opts)
     source = build_surface(filt.height, texture, cal.scale, opts, step, quiet)
@@ -481,8 +377,7 @@ def run_mesh(store: str | Path, out: str | Path, opts: MeshOptions,
     if source.n_vertices == 0 or (not opts.points and source.n_faces == 0):
         raise InputError("depth", "no surface left after filtering and discontinuity "
                                   "removal; lower --min-confidence or raise --max-slope")
-    sweep = meta["manifest"]["sweep"]
-    relation = ("height = (%.6g - D) mm" if sweep == "image_distance"
+    relation = ("height = (%.6g - D) mm" if manifest.depth_is_distance
                 else f"height = {opts.z_sign:+d}*z* - (%.6g), scaled to {cal.z_unit}")
     comments = [f"dfd {'point cloud' if opts.points else 'mesh'} of {Path(store).name}",
                 f"units {cal.units}; {relation % reference}",
