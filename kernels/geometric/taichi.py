@@ -42,19 +42,12 @@ from kernels.geometric.reference import (
     StackSearch,
 )
 from kernels.optics import PairDepthMap
-from kernels.runtime import BackendUnavailable, init_taichi, taichi_info, taichi_lock
+from kernels.runtime import BackendUnavailable, start_taichi, taichi_info, taichi_lock
 from kernels.scale_space import BlurBank
 
 BLOCK = 16  # columns per unrolled block
 STRIP_ROWS = 64  # output rows per strip on the CPU
 STRIP_BUDGET = 256 << 20  # bytes of intermediate arrays per strip
-
-
-def _arch(device: str | None) -> str:
-    arch = (device or "cpu").lower()
-    if arch not in ("cpu", "cuda", "vulkan"):
-        raise BackendUnavailable(f"taichi device must be cpu, cuda or vulkan, got {device!r}")
-    return arch
 
 
 @functools.cache
@@ -422,7 +415,7 @@ def _run(frames: np.ndarray, scale: float, pairs: Sequence[tuple[int, int]],
         return DepthStack(np.full((height, width), np.nan, np.float32),
                           np.zeros((height, width), np.float32), kept)
     plan = plan_stack(pairs, intervals, bank, params, noise_sigma)
-    ti = init_taichi(_arch(device), threads)
+    ti = start_taichi(device, threads)
     k = _kernels(ti)
     with taichi_lock():
         outs = _search(ti, k, frames, scale, plan, bank, device)
@@ -472,7 +465,7 @@ def _search(ti: Any, k: dict[str, Any], frames: np.ndarray, scale: float, plan: 
     nz = plan.max_sides
     # bank planes (f32), int64 window sums (vsp, vsr) and f32 moments (mp, mr) per row
     per_row = 4 * n_planes * (lev_cols + src_cols) + nz * lev_cols * (2 * 8 + 2 * 4)
-    rows = max(1, min(height, STRIP_ROWS if _arch(device) == "cpu" else height,
+    rows = max(1, min(height, STRIP_ROWS if taichi_info()["arch"] == "cpu" else height,
                       STRIP_BUDGET // per_row - 2 * wr))
     lev_rows = rows + 2 * wr
     src_rows = lev_rows + 2 * plan.r_max
@@ -531,9 +524,9 @@ def _search(ti: Any, k: dict[str, Any], frames: np.ndarray, scale: float, plan: 
 
 def describe(device: str | None = None, threads: int | None = None) -> dict[str, Any]:
     """Backend, device and versions (raises :class:`BackendUnavailable` when it cannot start)."""
-    arch = _arch(device)
-    ti = init_taichi(arch, threads)
+    ti = start_taichi(device, threads)
     info = taichi_info()
+    arch = info["arch"]
     return {
         "backend": "taichi",
         "device": arch if arch != "cpu" else _cpu_name(),
