@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 OUT ?= out
 export DFD_CACHE_DIR ?= $(CURDIR)/.cache
 
-.PHONY: setup test test-fast demo accuracy bench bench-scaling big-scan big-run real lint clean
+.PHONY: setup test test-fast demo accuracy bench bench-e2e bench-scaling big-scan big-run real lint clean
 
 setup: $(STAMP)
 
@@ -68,6 +68,12 @@ ACCURACY_ARGS ?= --table2
 accuracy: setup
 	$(PY) -m benchmarks.accuracy $(ACCURACY_ARGS)
 	$(PY) -m benchmarks.accuracy --method mrf --out benchmarks/ACCURACY_MRF.md
+
+# Whole processes: dfd ingest + dfd depth against benchmarks/plain_opencv_dfd.py on 13 × 640×480,
+# 2048² and 4096² renders; writes benchmarks/E2E.md. E2E_ARGS="--sizes 640x480 --repeats 1".
+E2E_ARGS ?=
+bench-e2e: setup
+	$(PY) -m benchmarks.e2e $(E2E_ARGS)
 
 # Chunked vs in-memory throughput, workers, tile size; writes benchmarks/SCALING.md.
 bench-scaling: setup

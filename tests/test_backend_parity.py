@@ -329,7 +329,8 @@ def test_tiled_depth_matches_whole_image(backend, tmp_path):
                             frames=6, seed=3), dump, quiet=True)
     whole = ingest(dump, tmp_path / "whole.zarr", tile=512, quiet=True)
     tiled = ingest(dump, tmp_path / "tiled.zarr", tile=48, quiet=True)
-    config = load_pipeline_config(overrides={"depth": {"backend": backend.name}})
+    config = load_pipeline_config(overrides={
+        "depth": {"backend": backend.name}, "geometric": {"tile": 0, "keep_intermediates": True}})
     assert config.geometric.shiftable_windows and config.geometric.window_radius == 4
     for store in (whole, tiled):
         run_depth(store, config, quiet=True)

@@ -20,7 +20,7 @@ from tests.conftest import run_cli
 def depth_store(small_dump, tmp_path_factory):
     store = tmp_path_factory.mktemp("e2e") / "s.zarr"
     assert run_cli("ingest", "-q", small_dump, store) == 0
-    assert run_cli("depth", "-q", store) == 0
+    assert run_cli("depth", "-q", store, "--set", "geometric.keep_intermediates=true") == 0
     return store
 
 
@@ -75,7 +75,8 @@ def test_tiled_depth_equals_whole_image(tmp_path):
                             frames=6, seed=3), dump, quiet=True)
     whole = ingest(dump, tmp_path / "whole.zarr", tile=512, quiet=True)
     tiled = ingest(dump, tmp_path / "tiled.zarr", tile=48, quiet=True)
-    config = load_pipeline_config(overrides={"depth": {"backend": "numpy"}})
+    config = load_pipeline_config(overrides={
+        "depth": {"backend": "numpy"}, "geometric": {"tile": 0, "keep_intermediates": True}})
     for store in (whole, tiled):
         run_depth(store, config, quiet=True)
     a, b = zarr.open_group(whole, mode="r"), zarr.open_group(tiled, mode="r")

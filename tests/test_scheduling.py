@@ -25,7 +25,8 @@ from pipeline.store.layout import StagedOutputs, open_store
 NAMES = ("depth", "confidence", "pairs/delta_sigma", "pairs/confidence")
 # Scheduling is what is tested here: the slow reference backend keeps runs long enough to be
 # killed mid-way (fast backends are checked tile by tile in test_backend_parity.py).
-BACKEND = {"depth": {"backend": "numpy"}}
+# Tiles of one store chunk (48 px), and the per-pair arrays kept so they are compared too.
+BACKEND = {"depth": {"backend": "numpy"}, "geometric": {"tile": 0, "keep_intermediates": True}}
 
 
 def _config(**sections: dict) -> dict:
@@ -100,7 +101,8 @@ def test_unaligned_tile_write_is_an_error(tiled, tmp_path):
 
 def _depth_cli(store: Path, *extra: str) -> list[str]:
     return [sys.executable, "-m", "pipeline.cli", "depth", "-q", str(store),
-            "--backend", "numpy", *extra]
+            "--backend", "numpy", "--set", "geometric.tile=0",
+            "--set", "geometric.keep_intermediates=true", *extra]
 
 
 @pytest.mark.slow

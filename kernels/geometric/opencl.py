@@ -289,7 +289,7 @@ class _Strips:
     def _programs(self) -> None:
         plan, vw, wr = self.plan, self.dev.vw, self.plan.window_radius
         common = (f"-DWR={wr}", f"-DNPTS={plan.points}", f"-DVW={vw}", f"-DLS={self.ls}",
-                  f"-DBW={vw if self.dev.is_cpu else self.ls}", f"-DBR={BANK_ROWS}",
+                  f"-DBW={vw if vw > 1 else self.ls}", f"-DBR={BANK_ROWS}",
                   f"-DQSCALE={quantum_scale(wr, self.frames, self.scale):.1f}f",
                   f"-DRAW_T={RAW_TYPES[self.frames.dtype]}", f"-DNP={len(plan.pairs)}",
                   f"-DSHIFT={int(self.shift > 0)}", f"-DFUSE={int(self.fusion is not None)}",

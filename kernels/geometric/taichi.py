@@ -418,7 +418,7 @@ def _run(frames: np.ndarray, scale: float, pairs: Sequence[tuple[int, int]],
     ti = start_taichi(device, threads)
     k = _kernels(ti)
     with taichi_lock():
-        outs = _search(ti, k, frames, scale, plan, bank, device)
+        outs = _search(ti, k, frames, scale, plan, bank)
         sel = [ti.ndarray(ti.f32, (n_pairs, height, width)) for _ in range(4)]
         shift = params.window_radius if len(params.window_offsets) > 1 else 0
         maps = fusion[0] if fusion is not None else np.zeros((n_pairs, 4), np.float32)
@@ -448,7 +448,7 @@ def _run(frames: np.ndarray, scale: float, pairs: Sequence[tuple[int, int]],
 
 
 def _search(ti: Any, k: dict[str, Any], frames: np.ndarray, scale: float, plan: Any,
-            bank: BlurBank, device: str | None) -> list[Any]:
+            bank: BlurBank) -> list[Any]:
     """The centred search of every pair: ``(Δσ, residual, confidence)`` ndarrays."""
     n_pairs = len(plan.pairs)
     _, height, width = frames.shape

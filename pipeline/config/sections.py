@@ -138,10 +138,12 @@ class GeometricConfig:
     bank_ratio: float = 1.25
     sigma_min: float = 0.5
     truncate: float = 3.5
-    keep_intermediates: bool = True
+    keep_intermediates: bool = False
+    tile: int = 1024
 
     def __post_init__(self) -> None:
         self.params()
+        _check(self.tile >= 0, "tile", "must be >= 0 (0: the store's chunk)")
         try:
             self.bank(1.0)
         except ValueError as e:

@@ -1,4 +1,5 @@
-"""``--method geometric``: the Δσ search per K-pair, Eq. 29 per pair, then K-pair fusion."""
+"""``--method geometric``: the Δσ search per K-pair, Eq. 29 per pair, then K-pair fusion, in
+one kernel call per tile (:func:`kernels.geometric.reference.depth_stack`)."""
 
 from __future__ import annotations
 
@@ -10,22 +11,26 @@ import numpy as np
 from kernels import BackendSpec, get_backend
 from kernels.geometric.reference import GeometricParams, halo
 from kernels.noise import stack_noise_sigma
-from kernels.optics import Sweep
+from kernels.optics import PairDepthMap
 from kernels.scale_space import BlurBank
 from pipeline.config import PipelineConfig
 from pipeline.config.sections import FusionConfig
 from pipeline.methods.base import MethodPlan, StackContext
 from pipeline.methods.calibration import calibrate_blur_slope
-from pipeline.methods.pairs import PairPlan, fuse_pairs
+from pipeline.methods.pairs import PairPlan
 from pipeline.store.layout import OutputSpec
 
 
 @dataclass(frozen=True)
 class GeometricTile:
-    """The per-tile work of the geometric method; picklable for process workers."""
+    """The per-tile work of the geometric method; picklable for process workers.
+
+    One call of the backend's ``depth_stack`` on the raw frames: search, window selection,
+    Eq. 29 and fusion all run in its kernels; the per-pair fields come back only when kept.
+    """
 
     backend: BackendSpec
-    sweep: Sweep
+    depth_maps: tuple[PairDepthMap, ...]
     pairs: tuple[tuple[int, int], ...]
     intervals: tuple[tuple[float, float], ...]
     bank: BlurBank
@@ -34,20 +39,20 @@ class GeometricTile:
     depth_range: tuple[float, float]
     noise_sigma: float
     scale: float
-    keep_intermediates: bool = True
+    keep_intermediates: bool = False
 
     def __call__(self, block: np.ndarray, inner: tuple[slice, slice]) -> dict[str, np.ndarray]:
-        frames = block.astype(np.float32) * np.float32(self.scale)
-        found = get_backend(self.backend).search_stack(
-            frames, self.pairs, self.intervals, self.bank, self.params, self.noise_sigma)
-        crop = (slice(None),) + inner
-        delta, residual = found.delta_sigma[crop], found.residual[crop]
-        depths, pair_conf, depth, conf = fuse_pairs(delta, found.confidence[crop], self.sweep,
-                                                    self.pairs, self.depth_range, self.fusion)
-        out = {"depth": depth, "confidence": conf, "pairs/depth": depths,
-               "pairs/confidence": pair_conf}
-        if self.keep_intermediates:
-            out.update({"pairs/delta_sigma": delta, "pairs/residual": residual})
+        found = get_backend(self.backend).depth_stack(
+            block, self.pairs, self.intervals, self.bank, self.params, self.noise_sigma,
+            self.depth_maps, self.depth_range, self.fusion.bins, self.fusion.min_confidence,
+            scale=self.scale, keep_pairs=self.keep_intermediates)
+        out = {"depth": found.depth[inner], "confidence": found.confidence[inner]}
+        if found.pairs is not None:
+            crop = (slice(None),) + inner
+            kept = found.pairs
+            out.update({"pairs/depth": kept.depth[crop], "pairs/confidence": kept.confidence[crop],
+                        "pairs/delta_sigma": kept.delta_sigma[crop],
+                        "pairs/residual": kept.residual[crop]})
         return out
 
 
@@ -70,15 +75,16 @@ class GeometricMethod:
         bank = config.geometric.bank(pp.reach)
         noise = stack_noise_sigma(context.central_crop())
         compute = GeometricTile(
-            backend=backend, sweep=sweep, pairs=pp.pairs, intervals=pp.intervals, bank=bank,
+            backend=backend, depth_maps=tuple(sweep.depth_map(i, j) for i, j in pp.pairs),
+            pairs=pp.pairs, intervals=pp.intervals, bank=bank,
             params=params, fusion=config.fusion, depth_range=pp.depth_range, noise_sigma=noise,
             scale=context.scale, keep_intermediates=config.geometric.keep_intermediates)
         p = len(pp.pairs)
-        outputs = [OutputSpec("depth", (h, w)), OutputSpec("confidence", (h, w), fill_value=0.0),
-                   OutputSpec("pairs/depth", (p, h, w)),
-                   OutputSpec("pairs/confidence", (p, h, w), fill_value=0.0)]
+        outputs = [OutputSpec("depth", (h, w)), OutputSpec("confidence", (h, w), fill_value=0.0)]
         if compute.keep_intermediates:
-            outputs += [OutputSpec("pairs/delta_sigma", (p, h, w)),
+            outputs += [OutputSpec("pairs/depth", (p, h, w)),
+                        OutputSpec("pairs/confidence", (p, h, w), fill_value=0.0),
+                        OutputSpec("pairs/delta_sigma", (p, h, w)),
                         OutputSpec("pairs/residual", (p, h, w))]
         parameters = {
             **pp.parameters(),
@@ -91,5 +97,7 @@ class GeometricMethod:
             parameters["blur_slope"] = calibration or {
                 "blur_slope": sweep.blur_slope,
                 "source": "option" if config.depth.blur_slope else "manifest"}
+        chunk = int(context.frames.chunks[-1])
+        tile = max(1, config.geometric.tile // chunk) * chunk if config.geometric.tile else None
         return MethodPlan(halo(bank, params), outputs, compute, parameters,
-                          context.depth_unit)
+                          context.depth_unit, tile=tile)

@@ -1,6 +1,7 @@
 """Running a stage's tile tasks on Dask: local schedulers or a distributed cluster.
 
-- ``sync``: one tile after another in this process (debugging, small stacks).
+- ``sync``: one tile after another in this process, reading the next tile and writing the
+  last one while a tile computes (pipeline.scheduling.pipelined).
 - ``threads`` / ``processes``: Dask's local schedulers with ``workers`` workers.
 - ``distributed``: a ``distributed.Client`` on a fresh ``LocalCluster`` (``local_cluster`` worker
   processes), an existing scheduler (``address``) or one named in a ``scheduler_file``. Tasks are
@@ -24,6 +25,7 @@ from dask.callbacks import Callback
 from pipeline.config.sections import ScheduleConfig
 from pipeline.errors import InputError
 from pipeline.progress import Progress
+from pipeline.scheduling.pipelined import StagedTask, run_pipelined
 
 # Writes are aligned to chunks by construction (pipeline.store.layout checks it); should anything
 # still hand Dask irregular chunks to write, fail instead of silently rechunking.
@@ -100,6 +102,8 @@ def run_tasks(
     if scheduling.scheduler == "sync":
         if setup:
             setup()
+        if isinstance(task, StagedTask):
+            return run_pipelined(task, items, progress)
         results = []
         for item in items:
             results.append(task(item))

@@ -82,7 +82,8 @@ def start_backend(spec: BackendSpec, scheduling: Scheduling) -> BackendSpec:
 
 @dataclass(frozen=True)
 class TileJob:
-    """Read one tile plus halo, compute it, write it and its completion record."""
+    """Read one tile plus halo, compute it, write it and its completion record (three steps,
+    which the ``sync`` scheduler overlaps across tiles: pipeline.scheduling.pipelined)."""
 
     store: str
     source: str
@@ -90,13 +91,22 @@ class TileJob:
     plan: MethodPlan
     staged: StagedOutputs
 
-    def __call__(self, index: tuple[int, int]) -> tuple[int, int]:
+    def read(self, index: tuple[int, int]) -> np.ndarray:
         tile = self.grid.tile_at(*index)
-        block = np.asarray(_frames(self.store, self.source)[(slice(None),) + tile.block])
+        return np.asarray(_frames(self.store, self.source)[(slice(None),) + tile.block])
+
+    def compute(self, index: tuple[int, int], block: np.ndarray) -> dict[str, np.ndarray]:
+        tile = self.grid.tile_at(*index)
         extra = {"origin": (tile.block[0].start, tile.block[1].start)} \
             if self.plan.wants_origin else {}
-        self.staged.write_tile(index, tile.region, self.plan.compute(block, tile.inner, **extra))
+        return self.plan.compute(block, tile.inner, **extra)
+
+    def write(self, index: tuple[int, int], values: dict[str, np.ndarray]) -> tuple[int, int]:
+        self.staged.write_tile(index, self.grid.tile_at(*index).region, values)
         return index
+
+    def __call__(self, index: tuple[int, int]) -> tuple[int, int]:
+        return self.write(index, self.compute(index, self.read(index)))
 
 
 def run_depth(
