@@ -112,10 +112,33 @@ typedef long16 longv;
 #define OR_LANES(v_) OR4_(((v_).lo | (v_).hi).lo | ((v_).lo | (v_).hi).hi)
 #define AND_LANES(v_) AND4_(((v_).lo & (v_).hi).lo & ((v_).lo & (v_).hi).hi)
 #endif
+// the least and the greatest lane of an intv
+inline int min_lanes(const intv v)
+{
+    int l[VW];
+    *(intv *)l = v;
+    int m = l[0];
+    for (int i = 1; i < VW; ++i)
+        m = l[i] < m ? l[i] : m;
+    return m;
+}
+inline int max_lanes(const intv v)
+{
+    int l[VW];
+    *(intv *)l = v;
+    int m = l[0];
+    for (int i = 1; i < VW; ++i)
+        m = l[i] > m ? l[i] : m;
+    return m;
+}
+#define MIN_LANES(v_) min_lanes(v_)
+#define MAX_LANES(v_) max_lanes(v_)
 #define GLOAD(p) (*(__global const floatv *)(p))
 #define GSTORE(p, v) (*(__global floatv *)(p) = (v))
 #define LLOAD(p) (*(__local const floatv *)(p))
 #define LSTORE(p, v) (*(__local floatv *)(p) = (v))
+#define LLOAD_G(p) (*(__global const floatv *)(p))
+#define LSTORE_G(p, v) (*(__global floatv *)(p) = (v))
 #define ILLOAD(p) (*(__local const longv *)(p))
 #define ILSTORE(p, v) (*(__local longv *)(p) = (v))
 // a float32 square in integer quanta of 1/QSCALE (2^-40: exact down to that; squares >= 0)
@@ -127,7 +150,10 @@ typedef long16 longv;
 // of BW) of BR level rows of one z: the vertical pass over its columns plus the horizontal
 // halo goes to local memory (the BR rows share the loads of their column, and give BR
 // independent FMA chains), then the horizontal pass; stored in the blocked layout above.
-// BR: level rows per work-item (set by the host, plan BANK_ROWS): BR independent FMA chains.
+// BR = 8 level rows per work-item: eight independent FMA chains, and each loaded input row
+// serves eight outputs. (Written out: PoCL keeps private arrays in memory, not registers.)
+#define BR 8
+#define ROWS8(X) X(0) X(1) X(2) X(3) X(4) X(5) X(6) X(7)
 __kernel void bank_levels(
     __global const float *src, const int src_rows, const int src_stride,
     const int pad,
@@ -150,38 +176,36 @@ __kernel void bank_levels(
 
     for (int m = lid; m < nvec; m += ls) {
         __global const float *col = s + m * VW - rk * src_stride;
-        floatv acc[BR], win[BR];
-        for (int i = 0; i < BR; ++i)
-            acc[i] = 0.0f;
-        for (int i = 0; i < BR - 1; ++i)
-            win[i] = GLOAD(col + i * src_stride);
+#define ZERO(i) floatv a##i = 0.0f;
+        ROWS8(ZERO)
+        floatv x0v = GLOAD(col), x1v = GLOAD(col + src_stride);
+        floatv x2v = GLOAD(col + 2 * src_stride), x3v = GLOAD(col + 3 * src_stride);
+        floatv x4v = GLOAD(col + 4 * src_stride), x5v = GLOAD(col + 5 * src_stride);
+        floatv x6v = GLOAD(col + 6 * src_stride);
         for (int t = 0; t <= 2 * rk; ++t) {
-            win[BR - 1] = GLOAD(col + (t + BR - 1) * src_stride);
+            const floatv x7v = GLOAD(col + (t + 7) * src_stride);
             const float w = g[t - rk];
-            for (int i = 0; i < BR; ++i)
-                acc[i] += w * win[i];
-            for (int i = 0; i < BR - 1; ++i)
-                win[i] = win[i + 1];
+#define FMA_V(i) a##i += w * x##i##v;
+            ROWS8(FMA_V)
+            x0v = x1v; x1v = x2v; x2v = x3v; x3v = x4v; x4v = x5v; x5v = x6v; x6v = x7v;
         }
-        for (int i = 0; i < BR; ++i)
-            LSTORE(vloc + i * vrow + m * VW, acc[i]);
+#define STORE_V(i) LSTORE(vloc + i * vrow + m * VW, a##i);
+        ROWS8(STORE_V)
     }
     barrier(CLK_LOCAL_MEM_FENCE);
-    floatv acc[BR];
-    for (int i = 0; i < BR; ++i)
-        acc[i] = 0.0f;
+    ROWS8(ZERO)
     __local const float *v = vloc + lid * VW;
     for (int t = 0; t <= 2 * rk; ++t) {
         const float w = g[t - rk];
-        for (int i = 0; i < BR; ++i)
-            acc[i] += w * LLOAD(v + i * vrow + t);
+#define FMA_H(i) a##i += w * LLOAD(v + i * vrow + t);
+        ROWS8(FMA_H)
     }
     const int c = x0 + lid * VW, slot = z_frame[z], nl = slot_levels[slot];
     const size_t row_step = (size_t)nl * BW;
     __global float *out = lev + slot_base[slot] + ((size_t)(c / BW) * lev_rows + r) * row_step
                           + (size_t)k * BW + c % BW;
-    for (int i = 0; i < BR; ++i)
-        GSTORE(out + i * row_step, acc[i]);
+#define STORE_H(i) GSTORE(out + i * row_step, a##i);
+    ROWS8(STORE_H)
 }
 
 // ---------------------------------------------------------------------------------------
@@ -262,12 +286,22 @@ inline float uniform_candidate(const float c, const int n_neg, const int n_pos,
 
 // ---------------------------------------------------------------------------------------
 // One pair on one strip: windowed moments, the multi-scale search, confidence.
-// A work-group (LS / VW work-items) owns LS output columns and a run of output rows. Per
-// side-level z (z < n_neg: levels of frame i against frame j, Eq. 23; then n_pos levels of
-// frame j against frame i, Eq. 22) it slides the vertical window sums of P and R down the
-// rows (exact integers in local memory, kept as floats beside them), forms the horizontal
-// sums (floats, always added in the same order, so a sum does not depend on the tile), and
-// then runs the search for each column. Results go to the ring rows of their image rows.
+//
+// A work-group (LS / VW work-items) owns LS output columns and a run of output rows, which it
+// slides down twice. Vertical window sums are exact integers (in local memory, kept as floats
+// beside them); horizontal sums are floats, always added in the same order, so no sum depends
+// on the tile.
+//
+// Phase A: the first level of the search tries the same NPTS + 1 candidates at every pixel,
+// so its Φ is summed directly, Φ = Σ_W (L_k + a·(L_{k+1} − L_k) − T)² (the reference's
+// quadratic in a, one window sum per candidate). Its minimum, mean and the Φ of the minimum's
+// neighbours go to `scratch`, and the work-group notes which bank intervals the later levels
+// can reach: they all lie between the neighbours of the first level's minimum (`reach`, a
+// table per minimum, one interval of margin either side).
+//
+// Phase B: P_z and R_z (z: side-levels, z < n_neg levels of frame i against frame j,
+// Eq. 23; then n_pos levels of frame j against frame i, Eq. 22) only for those intervals, and
+// the later levels of the search. Results go to the ring rows of their image rows.
 __kernel void pair_search(
     __global const float *lev, const int lev_rows,
     const int neg_src, const int neg_src_nl, const int neg_tgt, const int neg_tgt_nl,
@@ -281,8 +315,9 @@ __kernel void pair_search(
     const int out_rows, const int rows_per_group,
     __global float *out_delta, __global float *out_resid, __global float *out_conf,
     const int y0, const int ring, const int out_offset, const int out_stride,
+    __constant int *reach, __global float *scratch,
     __local long *vsp, __local long *vsr, __local float *vfp, __local float *vfr,
-    __local float *mp, __local float *mr)
+    __local float *mp, __local float *mr, __local int *bounds)
 {
     const int lid = get_local_id(0);
     const int x0 = get_group_id(0) * LS;
@@ -291,27 +326,137 @@ __kernel void pair_search(
     const int nvec = (LS + 2 * WR + VW - 1) / VW;    // vectors of window columns
     const int vs = nvec * VW;                         // numbers per z in vsp, vsr, vfp, vfr
     const float area = (2 * WR + 1) * (2 * WR + 1);
+    const float step0 = (beta - alpha) / NPTS;
+    __global float *keep = scratch + (size_t)(get_group_id(1) * get_num_groups(0)
+                                              + get_group_id(0)) * 5 * rows_per_group * LS;
 
+    // the first level's candidates: the same for every pixel
+    int cz[NPTS + 1], ck[NPTS + 1];
+    float ca[NPTS + 1];
+    {
+        float c = alpha;
+        for (int i = 0; i <= NPTS; ++i, c += step0)
+            ca[i] = uniform_candidate(c, n_neg, n_pos, var, inv_dt, ktable, ncell, inv_cell,
+                                      &ck[i], &cz[i]);
+    }
+
+    // ---- phase A
+    intv lo_neg = n_neg, hi_neg = -1, lo_pos = n_pos, hi_pos = -1;
+    const size_t lstep_s[2] = {(size_t)neg_src_nl * BW, (size_t)pos_src_nl * BW};
+    const size_t tstep_s[2] = {(size_t)neg_tgt_nl * BW, (size_t)pos_tgt_nl * BW};
     for (int r = r0; r < r1; ++r) {
-        // 1. vertical window sums over level rows r … r + 2 WR: start them, or slide by one
+        for (int m = lid; m < nvec; m += LS / VW) {
+            const int col = x0 + m * VW;
+            const size_t blk = (size_t)(col / BW) * lev_rows, cin = col % BW;
+            // each side's source frame levels and target frame at this column
+            __global const float *L_s[2] = {lev + neg_src + blk * lstep_s[0] + cin,
+                                            lev + pos_src + blk * lstep_s[1] + cin};
+            floatv tn_s[2], to_s[2];
+            for (int side = 0; side < 2; ++side) {
+                __global const float *T = lev + (side ? pos_tgt : neg_tgt)
+                                          + blk * tstep_s[side] + cin;
+                tn_s[side] = GLOAD(T + (r + 2 * WR) * tstep_s[side]);
+                to_s[side] = r > r0 ? GLOAD(T + (r - 1) * tstep_s[side]) : (floatv)0.0f;
+            }
+            for (int i = 0; i <= NPTS; ++i) {
+                const int side = cz[i] >= n_neg;
+                const float a = ca[i];
+                const size_t lstep = lstep_s[side];
+                __global const float *L = L_s[side] + ck[i] * BW;
+                const int at = i * vs + m * VW;
+                longv sp;
+                if (r == r0) {
+                    const size_t tstep = tstep_s[side];
+                    __global const float *T = lev + (side ? pos_tgt : neg_tgt) + blk * tstep
+                                              + cin;
+                    sp = 0;
+                    for (int q = r; q <= r + 2 * WR; ++q) {
+                        const floatv l0 = GLOAD(L + q * lstep), l1 = GLOAD(L + q * lstep + BW);
+                        const floatv e = (l0 + a * (l1 - l0)) - GLOAD(T + q * tstep);
+                        sp += QSQ(e);
+                    }
+                } else {
+                    __global const float *ln = L + (r + 2 * WR) * lstep;
+                    __global const float *lo = L + (r - 1) * lstep;
+                    const floatv n0 = GLOAD(ln), n1 = GLOAD(ln + BW);
+                    const floatv o0 = GLOAD(lo), o1 = GLOAD(lo + BW);
+                    const floatv en = (n0 + a * (n1 - n0)) - tn_s[side];
+                    const floatv eo = (o0 + a * (o1 - o0)) - to_s[side];
+                    sp = ILLOAD(vsp + at) + (QSQ(en) - QSQ(eo));
+                }
+                ILSTORE(vsp + at, sp);
+                LSTORE(vfp + at, TO_FLOAT(sp) * (1.0f / QSCALE));
+            }
+        }
+        barrier(CLK_LOCAL_MEM_FENCE);
+        {
+            const int m = lid, col = m * VW;
+            floatv best_v, nlv, nrv, pv, sum = 0.0f;
+            intv best, zb, kb, nlz, nlk, nrz, nrk, pz, pk, want_right;
+            RESET_TRACK()
+            for (int i = 0; i <= NPTS; ++i) {
+                __local const float *p = vfp + i * vs + col;
+                floatv v = LLOAD(p);
+                for (int t = 1; t <= 2 * WR; ++t)
+                    v += LLOAD(p + t);
+                sum += v;
+                TRACK(v, (intv)cz[i], (intv)ck[i], i)
+            }
+            const size_t at = (size_t)(r - r0) * LS + col;
+            const size_t f = (size_t)rows_per_group * LS;
+            LSTORE_G(keep + at, TO_FLOAT(best));
+            LSTORE_G(keep + f + at, sum / (NPTS + 1));
+            LSTORE_G(keep + 2 * f + at, SEL(best > 0, nlv, best_v));
+            LSTORE_G(keep + 3 * f + at, SEL(best < NPTS, nrv, best_v));
+            LSTORE_G(keep + 4 * f + at, best_v);
+            // the intervals the later levels can reach, on each side
+            lo_neg = SEL(IGATHER(reach, 4 * best) < lo_neg, IGATHER(reach, 4 * best), lo_neg);
+            hi_neg = SEL(IGATHER(reach, 4 * best + 1) > hi_neg, IGATHER(reach, 4 * best + 1),
+                         hi_neg);
+            lo_pos = SEL(IGATHER(reach, 4 * best + 2) < lo_pos, IGATHER(reach, 4 * best + 2),
+                         lo_pos);
+            hi_pos = SEL(IGATHER(reach, 4 * best + 3) > hi_pos, IGATHER(reach, 4 * best + 3),
+                         hi_pos);
+        }
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+    bounds[4 * lid] = MIN_LANES(lo_neg);
+    bounds[4 * lid + 1] = MAX_LANES(hi_neg);
+    bounds[4 * lid + 2] = MIN_LANES(lo_pos);
+    bounds[4 * lid + 3] = MAX_LANES(hi_pos);
+    barrier(CLK_LOCAL_MEM_FENCE);
+    int klo_neg = n_neg, khi_neg = -1, klo_pos = n_pos, khi_pos = -1;
+    for (int w = 0; w < LS / VW; ++w) {
+        klo_neg = bounds[4 * w] < klo_neg ? bounds[4 * w] : klo_neg;
+        khi_neg = bounds[4 * w + 1] > khi_neg ? bounds[4 * w + 1] : khi_neg;
+        klo_pos = bounds[4 * w + 2] < klo_pos ? bounds[4 * w + 2] : klo_pos;
+        khi_pos = bounds[4 * w + 3] > khi_pos ? bounds[4 * w + 3] : khi_pos;
+    }
+
+    // ---- phase B: P_k for intervals klo … khi + 1, R_k for klo … khi, on each side
+    for (int r = r0; r < r1; ++r) {
         for (int m = lid; m < nvec; m += LS / VW) {
             const int col = x0 + m * VW;
             const size_t blk = (size_t)(col / BW) * lev_rows, cin = col % BW;
             for (int side = 0; side < 2; ++side) {
                 const int n = side ? n_pos : n_neg;
                 const int z0 = side ? n_neg : 0;
+                const int ka = side ? klo_pos : klo_neg, kr = side ? khi_pos : khi_neg;
+                const int kb = kr + 1 < n ? kr + 1 : n - 1;
+                if (ka > kr)
+                    continue;
                 const size_t lstep = (size_t)(side ? pos_src_nl : neg_src_nl) * BW;
                 const size_t tstep = (size_t)(side ? pos_tgt_nl : neg_tgt_nl) * BW;
                 __global const float *L = lev + (side ? pos_src : neg_src) + blk * lstep + cin;
                 __global const float *T = lev + (side ? pos_tgt : neg_tgt) + blk * tstep + cin;
                 if (r == r0) {
-                    for (int k = 0; k < n; ++k) {
+                    for (int k = ka; k <= kb; ++k) {
                         longv sp = 0, sr = 0;
                         for (int q = r; q <= r + 2 * WR; ++q) {
                             __global const float *l = L + q * lstep + k * BW;
                             const floatv e = GLOAD(l) - GLOAD(T + q * tstep);
                             sp += QSQ(e);
-                            if (k + 1 < n) {
+                            if (k <= kr) {
                                 const floatv d = GLOAD(l + BW) - GLOAD(l);
                                 sr += QSQ(d);
                             }
@@ -327,20 +472,22 @@ __kernel void pair_search(
                     __global const float *lo_ = L + (r - 1) * lstep;
                     const floatv tn = GLOAD(T + (r + 2 * WR) * tstep);
                     const floatv to = GLOAD(T + (r - 1) * tstep);
-                    floatv ln = GLOAD(ln_), lo = GLOAD(lo_);
-                    for (int k = 0; k < n; ++k) {
+                    floatv ln = GLOAD(ln_ + ka * BW), lo = GLOAD(lo_ + ka * BW);
+                    for (int k = ka; k <= kb; ++k) {
                         const int at = (z0 + k) * vs + m * VW;
                         const floatv en = ln - tn, eo = lo - to;
                         const longv sp = ILLOAD(vsp + at) + (QSQ(en) - QSQ(eo));
                         ILSTORE(vsp + at, sp);
                         LSTORE(vfp + at, TO_FLOAT(sp) * (1.0f / QSCALE));
-                        if (k + 1 < n) {
+                        if (k < kb || (k == kr && k + 1 < n)) {
                             const floatv ln1 = GLOAD(ln_ + (k + 1) * BW);
                             const floatv lo1 = GLOAD(lo_ + (k + 1) * BW);
-                            const floatv dn = ln1 - ln, d_o = lo1 - lo;
-                            const longv sr = ILLOAD(vsr + at) + (QSQ(dn) - QSQ(d_o));
-                            ILSTORE(vsr + at, sr);
-                            LSTORE(vfr + at, TO_FLOAT(sr) * (1.0f / QSCALE));
+                            if (k <= kr) {
+                                const floatv dn = ln1 - ln, d_o = lo1 - lo;
+                                const longv sr = ILLOAD(vsr + at) + (QSQ(dn) - QSQ(d_o));
+                                ILSTORE(vsr + at, sr);
+                                LSTORE(vfr + at, TO_FLOAT(sr) * (1.0f / QSCALE));
+                            }
                             ln = ln1;
                             lo = lo1;
                         }
@@ -350,45 +497,55 @@ __kernel void pair_search(
         }
         barrier(CLK_LOCAL_MEM_FENCE);
 
-        // 2. horizontal window sums: P_z and R_z of this row's LS columns (VW per work-item)
         {
             const int m = lid;
-            for (int z = 0; z < n_neg + n_pos; ++z) {
-                __local const float *p = vfp + z * vs + m * VW;
-                __local const float *q = vfr + z * vs + m * VW;
-                floatv sp = LLOAD(p), sr = LLOAD(q);
-                for (int i = 1; i <= 2 * WR; ++i) {
-                    sp += LLOAD(p + i);
-                    sr += LLOAD(q + i);
+            for (int side = 0; side < 2; ++side) {
+                const int n = side ? n_pos : n_neg;
+                const int ka = side ? klo_pos : klo_neg, kr = side ? khi_pos : khi_neg;
+                const int kb = kr + 1 < n ? kr + 1 : n - 1;
+                if (ka > kr)
+                    continue;
+                for (int z = (side ? n_neg : 0) + ka; z <= (side ? n_neg : 0) + kb; ++z) {
+                    __local const float *p = vfp + z * vs + m * VW;
+                    __local const float *q = vfr + z * vs + m * VW;
+                    floatv sp = LLOAD(p), sr = LLOAD(q);
+                    for (int i = 1; i <= 2 * WR; ++i) {
+                        sp += LLOAD(p + i);
+                        sr += LLOAD(q + i);
+                    }
+                    LSTORE(mp + z * LS + m * VW, sp);
+                    LSTORE(mr + z * LS + m * VW, sr);
                 }
-                LSTORE(mp + z * LS + m * VW, sp);
-                LSTORE(mr + z * LS + m * VW, sr);
             }
 
-            // 3. the search (§2.2.2) and the confidence of the same columns
+            // the search (§2.2.2) and the confidence of the same columns
             const int col = m * VW;
             const intv lane = col + IOTA;
             floatv best_v, nlv, nrv, pv, lv, rv, phi_min, mean0, delta;
             intv best, zb, kb, nlz, nlk, nrz, nrk, pz, pk, want_right, lz, lk, rz, rk;
             intv z_best, k_best;
 
-            // level 0: the same grid for every column
-            floatv lo = alpha, hi = beta, sum = 0.0f;
-            const float step0 = (beta - alpha) / NPTS;
-            {
-                RESET_TRACK()
-                float c = alpha;
-                for (int i = 0; i <= NPTS; ++i, c += step0) {
-                    int k, z;
-                    const float a = uniform_candidate(c, n_neg, n_pos, var, inv_dt, ktable,
-                                                      ncell, inv_cell, &k, &z);
-                    const floatv v = PHI_UNIFORM(z, a);
-                    sum += v;
-                    TRACK(v, (intv)z, (intv)k, i)
-                }
-                mean0 = sum / (NPTS + 1);
-                FINISH_LEVEL(step0)
-            }
+            // the first level, from phase A
+            const size_t at = (size_t)(r - r0) * LS + col;
+            const size_t f = (size_t)rows_per_group * LS;
+            best = TO_INT(LLOAD_G(keep + at));
+            mean0 = LLOAD_G(keep + f + at);
+            lv = LLOAD_G(keep + 2 * f + at);
+            rv = LLOAD_G(keep + 3 * f + at);
+            phi_min = LLOAD_G(keep + 4 * f + at);
+            const intv inner_lo = best > 0, inner_hi = best < NPTS;
+            const intv below = SEL(inner_lo, best - 1, (intv)0);
+            const intv above = SEL(inner_hi, best + 1, (intv)NPTS);
+            z_best = IGATHER(cz, best);
+            k_best = IGATHER(ck, best);
+            lz = IGATHER(cz, below);
+            lk = IGATHER(ck, below);
+            rz = IGATHER(cz, above);
+            rk = IGATHER(ck, above);
+            floatv lo = alpha, hi;
+            lo = lo + step0 * TO_FLOAT(below);
+            delta = lo + step0 * TO_FLOAT(best - below);
+            hi = lo + step0 * TO_FLOAT(above - below);
             // level 1: its grid depends only on the level-0 minimum, so each of the (few)
             // minima present among the lanes gives uniform candidates
             if (SLEV > 1) {

@@ -30,6 +30,7 @@ import numpy as np
 
 from kernels.geometric.plan import (
     FramePlanes,
+    PairPlan,
     StackPlan,
     level_table,
     padded_rows_cols,
@@ -55,7 +56,7 @@ PAIR_LS = (64, 32, 16)  # pair_search output columns per work-group, largest fir
 # Floats per work-item; None: the device's (CPU: its native SIMD width, GPU: 1). Tests set it
 # to run the GPU's code path (1) or another CPU's (4, 8) on this machine.
 VECTOR_WIDTH: int | None = None
-BANK_ROWS = 8  # level rows per bank_levels work-item (BR in geometric.cl)
+BANK_ROWS = 8  # level rows per bank_levels work-item (BR in geometric.cl, fixed there)
 
 
 @functools.cache
@@ -162,10 +163,45 @@ RAW_TYPES = {np.dtype(np.float32): "float", np.dtype(np.uint16): "ushort",
              np.dtype(np.uint8): "uchar"}
 
 
+def profile_depth_stack(
+    frames: np.ndarray,
+    pairs: Sequence[tuple[int, int]],
+    intervals: Sequence[tuple[float, float]],
+    bank: BlurBank,
+    params: GeometricParams,
+    noise_sigma: float,
+    depth_maps: Sequence[PairDepthMap],
+    depth_range: tuple[float, float],
+    bins: int = 32,
+    min_confidence: float = 0.05,
+    *,
+    scale: float = 1.0,
+    device: str | None = None,
+    threads: int | None = None,
+) -> tuple[DepthStack, dict[str, float]]:
+    """:func:`depth_stack` on a profiling queue: the result and the device seconds of each
+    stage (``pad``, ``bank``, ``search``: moments and search, ``fuse``), for benchmarks."""
+    import pyopencl as cl
+
+    fusion = _Fusion(tuple(m.as_row() for m in depth_maps), tuple(sorted(depth_range)),
+                     int(bins), float(min_confidence))
+    ctx, _ = opencl_context(device, threads)
+    queue = cl.CommandQueue(ctx, properties=cl.command_queue_properties.PROFILING_ENABLE)
+    events: list[tuple[str, Any]] = []
+    out = _run(frames, scale, pairs, intervals, bank, params, noise_sigma, fusion, False,
+               device, threads, queue=queue, events=events)
+    seconds: dict[str, float] = {}
+    for stage, event in events:
+        seconds[stage] = seconds.get(stage, 0.0) + 1e-9 * (event.profile.end
+                                                            - event.profile.start)
+    return out, seconds
+
+
 def _run(frames: np.ndarray, scale: float, pairs: Sequence[tuple[int, int]],
          intervals: Sequence[tuple[float, float]], bank: BlurBank, params: GeometricParams,
          noise_sigma: float, fusion: _Fusion | None, keep: bool, device: str | None,
-         threads: int | None) -> DepthStack:
+         threads: int | None, queue: Any = None,
+         events: list[tuple[str, Any]] | None = None) -> DepthStack:
     frames = np.asarray(frames)
     if frames.ndim != 3:
         raise ValueError(f"frames must be (N, H, W), got shape {frames.shape}")
@@ -178,9 +214,11 @@ def _run(frames: np.ndarray, scale: float, pairs: Sequence[tuple[int, int]],
         return _empty(n_pairs, height, width, fusion is not None, keep)
     plan = plan_stack(pairs, intervals, bank, params, noise_sigma)
     with _launch_lock:
-        ctx, queue = opencl_context(device, threads)
-        return _Strips(ctx, queue, frames, float(scale), plan, bank, params, noise_sigma,
-                       fusion, keep).run()
+        ctx, default_queue = opencl_context(device, threads)
+        strips = _Strips(ctx, queue or default_queue, frames, float(scale), plan, bank, params,
+                         noise_sigma, fusion, keep)
+        strips.events = events
+        return strips.run()
 
 
 def _empty(n_pairs: int, height: int, width: int, fused: bool, keep: bool) -> DepthStack:
@@ -205,6 +243,7 @@ class _Strips:
         self.frames, self.scale, self.plan, self.params = frames, scale, plan, params
         self.bank = bank
         self.noise_sigma, self.fusion, self.keep = noise_sigma, fusion, keep
+        self.events: list[tuple[str, Any]] | None = None
         self.dev = dev = _Device(ctx)
         _, self.height, self.width = frames.shape
         vw, wr = dev.vw, plan.window_radius
@@ -212,10 +251,15 @@ class _Strips:
         self.planes = FramePlanes.of(plan)
         self.ls = ls = dev.pair_ls(plan.max_sides, wr)
         self.n_blocks = -(-self.width // ls)
-        self.bank_cols = dev.bank_ls * vw
         self.nvec = -(-(ls + 2 * wr) // vw)
-        self.lev_cols = -(-((self.n_blocks - 1) * ls + self.nvec * vw) // self.bank_cols) \
-            * self.bank_cols
+        # level columns pair_search reads, in bank_levels work-groups of at most bank_ls
+        # vectors, as few and as evenly filled as possible (each covers whole blocks of BW)
+        need = (self.n_blocks - 1) * ls + self.nvec * vw
+        unit = vw if vw > 1 else ls
+        groups = -(-need // (dev.bank_ls * vw))
+        self.bank_cols = -(-need // (groups * unit)) * unit
+        self.bank_ls = self.bank_cols // vw
+        self.lev_cols = groups * self.bank_cols
         self.src_cols = self.lev_cols + 2 * self.pad + vw
         self.rows = _strip_rows(self.height, self.planes.n_planes, self.lev_cols, wr,
                                 dev.is_cpu)
@@ -226,13 +270,15 @@ class _Strips:
         self.ring_stride = self.n_blocks * ls
 
     # ------------------------------------------------------------------ buffers and programs
+    def _const(self, a: np.ndarray) -> Any:
+        mf = self.cl.mem_flags
+        return self.cl.Buffer(self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                              hostbuf=np.ascontiguousarray(a))
+
     def _buffers(self) -> None:
         cl, ctx, plan, bank = self.cl, self.ctx, self.plan, self.bank
         mf = cl.mem_flags
-
-        def const(a: np.ndarray) -> Any:
-            return cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR,
-                             hostbuf=np.ascontiguousarray(a))
+        const = self._const
 
         levels = plan.bank_levels
         taps = np.concatenate([bank.kernels[k] for k in range(levels)]).astype(np.float32)
@@ -289,7 +335,7 @@ class _Strips:
     def _programs(self) -> None:
         plan, vw, wr = self.plan, self.dev.vw, self.plan.window_radius
         common = (f"-DWR={wr}", f"-DNPTS={plan.points}", f"-DVW={vw}", f"-DLS={self.ls}",
-                  f"-DBW={vw if vw > 1 else self.ls}", f"-DBR={BANK_ROWS}",
+                  f"-DBW={vw if vw > 1 else self.ls}",
                   f"-DQSCALE={quantum_scale(wr, self.frames, self.scale):.1f}f",
                   f"-DRAW_T={RAW_TYPES[self.frames.dtype]}", f"-DNP={len(plan.pairs)}",
                   f"-DSHIFT={int(self.shift > 0)}", f"-DFUSE={int(self.fusion is not None)}",
@@ -309,12 +355,18 @@ class _Strips:
         self._programs()
         vw, ls = dev.vw, self.ls
         order = self.planes.order
-        nz = plan.max_sides
+        rows_per_group = max(8, -(-self.rows // 2)) if dev.is_cpu else 8
+        nz = max(plan.max_sides, plan.points + 1)  # side-levels, or first-level candidates
         nz_local = cl.LocalMemory(8 * nz * self.nvec * vw)  # int64 vertical window sums
         vf_local = cl.LocalMemory(4 * nz * self.nvec * vw)  # the same as floats
         mz_local = cl.LocalMemory(4 * nz * ls)
+        bounds_local = cl.LocalMemory(4 * 4 * (ls // vw))
+        groups_x = self.n_blocks
+        scratch = cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE,
+                            4 * 5 * ls * groups_x * (self.rows + rows_per_group))
+        reach = {index: self._const(_reach_table(p, self.bank, plan.points))
+                 for index, p in enumerate(plan.pairs)}
         vloc = cl.LocalMemory(4 * BANK_ROWS * (self.bank_cols + 2 * plan.r_max + vw))
-        rows_per_group = max(8, -(-self.rows // 2)) if dev.is_cpu else 8
         pair_order = _chained(plan)
         fuse_local = None if dev.is_cpu else (min(dev.max_wg, 64), 1)
         fuse_cols = -(-self.width // vw)
@@ -324,7 +376,8 @@ class _Strips:
         fused_to = 0
         for y0 in range(0, height, self.rows):
             y1 = min(height, y0 + self.rows)
-            self.pad_kernel(queue, (self.src_cols, self.src_rows, len(order)), None,
+            self._timed("pad", self.pad_kernel)(
+                            queue, (self.src_cols, self.src_rows, len(order)), None,
                             self.raw_b, np.int32(height), np.int32(self.width), self.order_b,
                             self.rows_b, np.int32(y0), self.cols_b, np.float32(self.scale),
                             self.src_b, np.int32(self.src_rows), np.int32(self.src_cols))
@@ -339,15 +392,15 @@ class _Strips:
                     if f in blurred:
                         continue
                     blurred.add(f)
-                    self.bank_kernel(
+                    self._timed("bank", self.bank_kernel)(
                         queue, (self.lev_cols // vw, self.lev_rows // BANK_ROWS, plan.need[f]),
-                        (dev.bank_ls, 1, 1),
+                        (self.bank_ls, 1, 1),
                         self.src_b, np.int32(self.src_rows), np.int32(self.src_cols),
                         np.int32(self.pad), self.zf_b, self.zl_b, self.taps_b, self.off_b,
                         self.rad_b, self.sb_b, self.sl_b, self.lev_b, np.int32(self.lev_rows),
                         vloc, global_offset=(0, 0, self.planes.plane_of[f]))
                 base, nl = self.slot_base, self.slot_levels
-                self.pair_kernels[p.search_levels](
+                self._timed("search", self.pair_kernels[p.search_levels])(
                     queue, (self.n_blocks * ls // vw, groups), (ls // vw, 1),
                     self.lev_b, np.int32(self.lev_rows),
                     np.int32(base[p.i]), np.int32(nl[p.i]), np.int32(base[p.j]),
@@ -361,13 +414,26 @@ class _Strips:
                     np.int32(out_rows), np.int32(rows_per_group),
                     *self.ring_b, np.int32(y0), np.int32(self.ring),
                     np.int32(index * self.ring * self.ring_stride), np.int32(self.ring_stride),
-                    nz_local, nz_local, vf_local, vf_local, mz_local, mz_local)
+                    reach[index], scratch,
+                    nz_local, nz_local, vf_local, vf_local, mz_local, mz_local, bounds_local)
             # rows whose windows, shifted by up to R rows, are all searched now
             ready = height if y1 == height else y1 - self.shift
             if ready > fused_to:
                 self._fuse(fused_to, ready, fuse_cols, fuse_local)
                 fused_to = ready
         return self._results()
+
+    def _timed(self, stage: str, kernel: Any) -> Any:
+        """``kernel``, recording its event under ``stage`` when the call is profiled."""
+        if self.events is None:
+            return kernel
+
+        def launch(*args: Any, **kwargs: Any) -> Any:
+            event = kernel(*args, **kwargs)
+            self.events.append((stage, event))
+            return event
+
+        return launch
 
     def _fuse(self, y_first: int, y_end: int, cols: int,
               local: tuple[int, int] | None) -> None:
@@ -383,7 +449,7 @@ class _Strips:
             lo_hi = lo_lo = inv_width = np.float32(0)
             bins, min_conf = np.int32(1), np.float32(0)
         d = self.dummy_b
-        self.fuse_kernel(
+        self._timed("fuse", self.fuse_kernel)(
             self.queue, (cols, y_end - y_first), local,
             *self.ring_b, np.int32(self.ring), np.int32(self.ring_stride),
             np.int32(self.height), np.int32(self.width), np.int32(y_first),
@@ -419,6 +485,37 @@ class _Strips:
             return DepthStack(np.full((h, w), np.nan, np.float32),
                               np.zeros((h, w), np.float32), kept)
         return DepthStack(o["depth"], o["confidence"], kept)
+
+
+def _reach_table(p: PairPlan, bank: BlurBank, points: int) -> np.ndarray:
+    """Per first-level minimum ``b``: the bank intervals the later levels can reach on each
+    side, ``(neg_lo, neg_hi, pos_lo, pos_hi)`` (empty: lo > hi).
+
+    The later levels search between the first level's grid points ``b − 1`` and ``b + 1``
+    (clamped to the grid); an interval of margin either side covers float32 rounding of the
+    candidates.
+    """
+    var = bank.variances
+    step = (p.beta - p.alpha) / points
+
+    def interval(x: float, n: int) -> int:
+        k = int(np.searchsorted(var[:n], x * x, side="right")) - 1
+        return min(max(k, 0), n - 2)
+
+    rows = []
+    for b in range(points + 1):
+        c_lo = p.alpha + step * max(b - 1, 0)
+        c_hi = p.alpha + step * min(b + 1, points)
+        neg, pos = (p.n_neg, -1), (p.n_pos, -1)
+        tol = 1e-5 * abs(step)  # a candidate at 0 may round to either side
+        if c_lo < tol:
+            neg = (max(0, interval(max(-c_hi, 0.0), p.n_neg) - 1),
+                   min(p.n_neg - 2, interval(max(-c_lo, 0.0), p.n_neg) + 1))
+        if c_hi > -tol:
+            pos = (max(0, interval(max(c_lo, 0.0), p.n_pos) - 1),
+                   min(p.n_pos - 2, interval(max(c_hi, 0.0), p.n_pos) + 1))
+        rows.append(neg + pos)
+    return np.array(rows, np.int32).reshape(-1)
 
 
 def _chained(plan: StackPlan) -> list[int]:
