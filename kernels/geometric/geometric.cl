@@ -204,7 +204,13 @@ __kernel void bank_levels(
     const size_t row_step = (size_t)nl * BW;
     __global float *out = lev + slot_base[slot] + ((size_t)(c / BW) * lev_rows + r) * row_step
                           + (size_t)k * BW + c % BW;
+#if NT_STORES
+    // levels are read by later launches, long after this cache line would be evicted:
+    // stream them to memory without reading the line first
+#define STORE_H(i) __builtin_nontemporal_store(a##i, (__global floatv *)(out + i * row_step));
+#else
 #define STORE_H(i) GSTORE(out + i * row_step, a##i);
+#endif
     ROWS8(STORE_H)
 }
 
