@@ -46,6 +46,7 @@
 
 #if VW == 1
 typedef float floatv;
+typedef float floatv_aligned;
 typedef int intv;
 typedef long longv;
 #define IOTA 0
@@ -53,6 +54,7 @@ typedef long longv;
 #define IGATHER(p, i) ((p)[i])
 #elif VW == 4
 typedef float4 __attribute__((aligned(4))) floatv;
+typedef float4 floatv_aligned;
 typedef int4 intv;
 typedef long4 longv;
 #define IOTA ((intv)(0, 1, 2, 3))
@@ -60,6 +62,7 @@ typedef long4 longv;
 #define IGATHER(p, i) ((intv)((p)[(i).s0], (p)[(i).s1], (p)[(i).s2], (p)[(i).s3]))
 #elif VW == 8
 typedef float8 __attribute__((aligned(4))) floatv;
+typedef float8 floatv_aligned;
 typedef int8 intv;
 typedef long8 longv;
 #define IOTA ((intv)(0, 1, 2, 3, 4, 5, 6, 7))
@@ -69,6 +72,7 @@ typedef long8 longv;
                           (p)[(i).s4], (p)[(i).s5], (p)[(i).s6], (p)[(i).s7]))
 #elif VW == 16
 typedef float16 __attribute__((aligned(4))) floatv;
+typedef float16 floatv_aligned;
 typedef int16 intv;
 typedef long16 longv;
 #define IOTA ((intv)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15))
@@ -207,7 +211,9 @@ __kernel void bank_levels(
 #if NT_STORES
     // levels are read by later launches, long after this cache line would be evicted:
     // stream them to memory without reading the line first
-#define STORE_H(i) __builtin_nontemporal_store(a##i, (__global floatv *)(out + i * row_step));
+    // (a whole vector at a multiple of BW = VW floats: aligned, so one streaming store each)
+#define STORE_H(i) __builtin_nontemporal_store((floatv_aligned)a##i,                        \
+                                               (__global floatv_aligned *)(out + i * row_step));
 #else
 #define STORE_H(i) GSTORE(out + i * row_step, a##i);
 #endif

@@ -52,6 +52,7 @@ SOURCE = Path(__file__).with_name("geometric.cl")
 # every CPU core through PoCL anyway).
 _launch_lock = threading.Lock()
 STRIP_BUDGET = 192 << 20  # bytes of bank levels held per strip
+STRIP_ROWS = 64  # output rows per strip on CPUs
 PAIR_LS = (64, 32, 16)  # pair_search output columns per work-group, largest first
 # Floats per work-item; None: the device's (CPU: its native SIMD width, GPU: 1). Tests set it
 # to run the GPU's code path (1) or another CPU's (4, 8) on this machine.
@@ -536,7 +537,7 @@ def _strip_rows(height: int, n_planes: int, lev_stride: int, wr: int, is_cpu: bo
     """Output rows per strip: 64 on CPUs (cache), the whole image on GPUs, within budget."""
     per_row = 4 * n_planes * lev_stride
     fit = STRIP_BUDGET // max(per_row, 1) - 2 * wr - 1
-    preferred = 128 if is_cpu else height
+    preferred = STRIP_ROWS if is_cpu else height
     return int(max(8, min(height, preferred, fit)))
 
 
