@@ -364,6 +364,17 @@ __kernel void pair_search(
             __global const float *L_s[2] = {lev + neg_src + blk * lstep_s[0] + cin,
                                             lev + pos_src + blk * lstep_s[1] + cin};
             floatv tn_s[2], to_s[2];
+#if PREFETCH
+            // the levels come from memory (streamed out by bank_levels): ask for the row that
+            // the slide reaches PREFETCH rows from now, every level of both frames
+            if (r + 2 * WR + PREFETCH < lev_rows) {
+                const int q = r + 2 * WR + PREFETCH;
+                for (int j = 0; j < neg_src_nl; ++j)
+                    __builtin_prefetch(L_s[0] + q * lstep_s[0] + j * BW);
+                for (int j = 0; j < pos_src_nl; ++j)
+                    __builtin_prefetch(L_s[1] + q * lstep_s[1] + j * BW);
+            }
+#endif
             for (int side = 0; side < 2; ++side) {
                 __global const float *T = lev + (side ? pos_tgt : neg_tgt)
                                           + blk * tstep_s[side] + cin;

@@ -59,6 +59,7 @@ PAIR_LS = (64, 32, 16)  # pair_search output columns per work-group, largest fir
 VECTOR_WIDTH: int | None = None
 BANK_ROWS = 8  # level rows per bank_levels work-item (BR in geometric.cl, fixed there)
 NT_STORES = True  # CPU devices (PoCL): bank levels stored with non-temporal stores
+PREFETCH_ROWS = 4  # CPU devices: the search prefetches the level rows this far ahead (0: off)
 
 
 @functools.cache
@@ -339,6 +340,7 @@ class _Strips:
         common = (f"-DWR={wr}", f"-DNPTS={plan.points}", f"-DVW={vw}", f"-DLS={self.ls}",
                   f"-DBW={vw if vw > 1 else self.ls}",
                   f"-DNT_STORES={int(NT_STORES and self.dev.is_cpu)}",
+                  f"-DPREFETCH={PREFETCH_ROWS if self.dev.is_cpu else 0}",
                   f"-DQSCALE={quantum_scale(wr, self.frames, self.scale):.1f}f",
                   f"-DRAW_T={RAW_TYPES[self.frames.dtype]}", f"-DNP={len(plan.pairs)}",
                   f"-DSHIFT={int(self.shift > 0)}", f"-DFUSE={int(self.fusion is not None)}",
