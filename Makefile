@@ -54,7 +54,7 @@ clean:
 # Issue 5: a 13 × 8192 × 8192 uint16 scan (1.7 GB; not committed), and the end-to-end run with
 # peak memory measured from outside. BIG_DEPTH_ARGS passes options to `dfd depth`.
 BIG := datasets/generated/big-8k
-BIG_DEPTH_ARGS ?= --scheduler threads --workers 2
+BIG_DEPTH_ARGS ?=
 big-scan: setup
 	@test -f $(BIG)/dump/ground_truth_depth.npy || $(DFD) simulate --out $(BIG)/dump \
 	  --size 8192x8192 --frames 13 --mosaic 4 --texture gravel --overwrite

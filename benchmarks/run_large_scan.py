@@ -10,7 +10,9 @@ and its children) every 50 ms, and writes benchmarks/LARGE.md.
 from __future__ import annotations
 
 import json
+import os
 import platform
+import resource
 import shutil
 import subprocess
 import sys
@@ -18,14 +20,17 @@ import time
 from datetime import UTC, datetime
 from pathlib import Path
 
+import numpy as np
 import psutil
 
 ROOT = Path(__file__).resolve().parents[1]
 DFD = str(ROOT / ".venv" / "bin" / "dfd")
 
 
-def measure(cmd: list[str]) -> tuple[float, float]:
-    """Wall time (s) and peak RSS (GiB) of ``cmd`` and its children."""
+def measure(cmd: list[str]) -> tuple[float, float, float]:
+    """Wall time (s), peak RSS (GiB) and CPU time (s, user + system) of ``cmd`` and its
+    children."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     proc = subprocess.Popen(cmd)
     ps = psutil.Process(proc.pid)
@@ -39,7 +44,10 @@ def measure(cmd: list[str]) -> tuple[float, float]:
         time.sleep(0.05)
     if proc.returncode != 0:
         sys.exit(f"{' '.join(cmd)} failed with exit code {proc.returncode}")
-    return time.perf_counter() - start, peak / 2**30
+    wall = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, peak / 2**30, cpu
 
 
 def main() -> None:
@@ -54,7 +62,9 @@ def main() -> None:
         "export": [DFD, "export", str(store), "--array", "depth", "--out",
                    str(work / "depth.png")],
     }
+    load_start = os.getloadavg()
     rows = {name: measure(cmd) for name, cmd in steps.items()}
+    load_end = os.getloadavg()
     import zarr
 
     group = zarr.open_group(store, mode="r")
@@ -63,12 +73,21 @@ def main() -> None:
     gib = frames.nbytes / 2**30
     made = group.attrs["dfd"]["arrays"]["depth"]
     pairs = len(made["parameters"].get("pairs", [])) or 1
+    from pipeline.stages.evaluate import depth_metrics
+
+    truth = dump / "ground_truth_depth.npy"
+    metrics = depth_metrics(group["depth"][...], np.load(truth)) if truth.exists() else None
     lines = [
         "# Large scan, end to end",
         "",
         f"{datetime.now(UTC).date()} · {platform.processor() or platform.machine()} · "
         f"{psutil.cpu_count()} cores · {psutil.virtual_memory().total / 2**30:.0f} GiB · "
-        f"`dfd depth {' '.join(extra)}`",
+        f"`dfd depth{''.join(' ' + a for a in extra)}`" + ("" if extra else " (the defaults)"),
+        "",
+        f"Load average at start / end: {[round(x, 2) for x in load_start]} / "
+        f"{[round(x, 2) for x in load_end]} (a machine shared with other engineers: wall "
+        "times stretch with their load; CPU times, user + system of each process tree, are "
+        "steadier).",
         "",
         f"Stack {size} {frames.dtype} ({gib:.2f} GiB); `{made['method']}` on the "
         f"`{made['backend']}` backend, {pairs} pairs "
@@ -76,15 +95,21 @@ def main() -> None:
         "Mpixel·pairs/s). Peak RSS is the sum over each process and its children, sampled "
         "every 50 ms from outside.",
         "",
-        "| step | wall time (s) | peak RSS (GiB) |",
-        "| --- | ---: | ---: |",
-        *[f"| {k} | {t:.1f} | {m:.2f} |" for k, (t, m) in rows.items()],
-        f"| **all** | **{sum(t for t, _ in rows.values()):.1f}** | "
-        f"**{max(m for _, m in rows.values()):.2f}** |",
+        "| step | wall time (s) | CPU time (s) | peak RSS (GiB) |",
+        "| --- | ---: | ---: | ---: |",
+        *[f"| {k} | {t:.1f} | {c:.1f} | {m:.2f} |" for k, (t, m, c) in rows.items()],
+        f"| **all** | **{sum(t for t, _, _ in rows.values()):.1f}** | "
+        f"**{sum(c for _, _, c in rows.values()):.1f}** | "
+        f"**{max(m for _, m, _ in rows.values()):.2f}** |",
         "",
     ]
+    if metrics:
+        lines += [f"Depth of this run against the truth: RMS {metrics['rms']:.4g} "
+                  f"{made.get('depth_unit', '')} ({100 * metrics['rms_of_range']:.2f} % of the "
+                  f"depth range), valid fraction {metrics['valid_fraction']:.3f}.", ""]
     (ROOT / "benchmarks" / "LARGE.md").write_text("\n".join(lines))
-    print(json.dumps({k: {"seconds": t, "peak_rss_gib": m} for k, (t, m) in rows.items()}))
+    print(json.dumps({k: {"seconds": t, "cpu_seconds": c, "peak_rss_gib": m}
+                      for k, (t, m, c) in rows.items()}))
 
 
 if __name__ == "__main__":

@@ -213,3 +213,14 @@ def test_opencl_vector_widths_fuse_like_the_reference(width, monkeypatch):
     both = np.isfinite(out.depth) & np.isfinite(ref.depth)
     assert np.mean(np.isfinite(out.depth) == np.isfinite(ref.depth)) >= 0.995
     assert np.sqrt(np.mean((out.depth[both] - ref.depth[both]) ** 2)) < 1e-3 * span
+
+
+def test_a_wide_strip_runs(backend):
+    """A 1058-px-wide block (a 1024-px pipeline tile and its halo, 67 vectors of 16): the
+    fusion kernel once ran in work-groups so large that PoCL's per-group private arrays
+    overflowed a thread stack there."""
+    frames, _, depth_range, pairs, intervals, bank, noise, maps = _case(12, (70, 1058), False)
+    out = backend.depth_stack(np.round(frames * 65535).astype(np.uint16), pairs, intervals,
+                              bank, geo.GeometricParams(), noise, maps, depth_range,
+                              scale=1 / 65535)
+    assert out.depth.shape == (70, 1058) and np.isfinite(out.depth).mean() > 0.5

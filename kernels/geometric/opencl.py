@@ -373,10 +373,10 @@ class _Strips:
                  for index, p in enumerate(plan.pairs)}
         vloc = cl.LocalMemory(4 * BANK_ROWS * (self.bank_cols + 2 * plan.r_max + vw))
         pair_order = _chained(plan)
-        fuse_local = None if dev.is_cpu else (min(dev.max_wg, 64), 1)
-        fuse_cols = -(-self.width // vw)
-        if fuse_local is not None:
-            fuse_cols = -(-fuse_cols // fuse_local[0]) * fuse_local[0]
+        # fuse_pairs keeps every pair's votes in private arrays: on CPUs PoCL puts a
+        # work-group's private arrays on its thread's stack, so work-groups stay small there
+        fuse_local = (4, 1) if dev.is_cpu else (min(dev.max_wg, 64), 1)
+        fuse_cols = -(-(-(-self.width // vw)) // fuse_local[0]) * fuse_local[0]
         height = self.height
         fused_to = 0
         for y0 in range(0, height, self.rows):
