@@ -46,6 +46,9 @@ from kernels.runtime import BackendUnavailable, start_taichi, taichi_info, taich
 from kernels.scale_space import BlurBank
 
 BLOCK = 16  # columns per unrolled block
+# raw frame types read as they are (others are converted to float32 first)
+RAW_TYPES = {np.dtype(np.float32): lambda ti: ti.f32, np.dtype(np.uint16): lambda ti: ti.u16,
+             np.dtype(np.uint8): lambda ti: ti.u8}
 STRIP_ROWS = 64  # output rows per strip on the CPU
 STRIP_BUDGET = 256 << 20  # bytes of intermediate arrays per strip
 
@@ -55,6 +58,15 @@ def _kernels(ti: Any) -> dict[str, Any]:
     """The Taichi kernels, defined once the runtime is initialised."""
     nd = ti.types.ndarray
     f32, i32 = ti.f32, ti.i32
+
+    @ti.kernel
+    def pad_strip(raw: nd(ndim=3), slot_frame: nd(dtype=i32, ndim=1),
+                  rows: nd(dtype=i32, ndim=1), cols: nd(dtype=i32, ndim=1), row0: i32,
+                  scale: f32, src: nd(dtype=f32, ndim=3), n_slots: i32, src_rows: i32,
+                  src_cols: i32):
+        # src[s, q, c]: frame slot_frame[s] at reflected row rows[row0 + q], column cols[c]
+        for s, q, c in ti.ndrange(n_slots, src_rows, src_cols):
+            src[s, q, c] = scale * ti.cast(raw[slot_frame[s], rows[row0 + q], cols[c]], f32)
 
     @ti.kernel
     def vertical_blur(src: nd(dtype=f32, ndim=3), out: nd(dtype=f32, ndim=3),
@@ -350,7 +362,8 @@ def _kernels(ti: Any) -> dict[str, Any]:
             b = ti.math.clamp(((d - lo_hi) - lo_lo) * inv_width, 0.0, bins - 1.0)
         return ti.cast(b, i32)
 
-    return {"vertical_blur": vertical_blur, "horizontal_blur": horizontal_blur,
+    return {"pad_strip": pad_strip, "vertical_blur": vertical_blur,
+            "horizontal_blur": horizontal_blur,
             "vertical_sums": vertical_sums, "horizontal_sums": horizontal_sums,
             "search": search, "select_pairs": select_pairs, "fuse": fuse}
 
@@ -496,15 +509,19 @@ def _search(ti: Any, k: dict[str, Any], frames: np.ndarray, scale: float, plan: 
     mr_n = ti.ndarray(ti.f32, (nz, rows, width))
     outs = [ti.ndarray(ti.f32, (n_pairs, height, width)) for _ in range(3)]
     qscale = quantum_scale(wr, frames, scale)
-    host_src = np.empty((len(order), src_rows, src_cols), np.float32)
+    # the raw frames go to the device once; each strip's padded rows are gathered there
+    raw = frames if frames.dtype in RAW_TYPES else frames.astype(np.float32)
+    raw_n = ti.ndarray(RAW_TYPES[raw.dtype](ti), raw.shape)
+    raw_n.from_numpy(np.ascontiguousarray(raw))
+    n_strips = -(-height // rows)
+    pad_rows, pad_cols = padded_rows_cols(0, n_strips * rows + lev_rows, pad, height, width,
+                                          src_cols - 2 * pad)
+    rows_n, cols_n = nd(pad_rows.astype(np.int32)), nd(pad_cols.astype(np.int32))
+    order_n = nd(np.array(order, np.int32))
     for y0 in range(0, height, rows):
         out_rows = min(height, y0 + rows) - y0
-        src_r, src_c = padded_rows_cols(y0, y0 + src_rows - 2 * pad, pad, height, width,
-                                        src_cols - 2 * pad)
-        for s, f in enumerate(order):
-            np.multiply(frames[f][np.ix_(src_r, src_c)], np.float32(scale), out=host_src[s],
-                        casting="unsafe")
-        src_n.from_numpy(host_src)
+        k["pad_strip"](raw_n, order_n, rows_n, cols_n, y0, scale, src_n, len(order), src_rows,
+                       src_cols)
         k["vertical_blur"](src_n, vert_n, zf_n, zl_n, taps_n, off_n, rad_n, n_planes,
                            lev_rows, vert_blocks, plan.r_max)
         k["horizontal_blur"](vert_n, lev_n, zl_n, taps_n, off_n, rad_n, n_planes,
