@@ -345,17 +345,17 @@ class _Strips:
                   f"-DRAW_T={RAW_TYPES[self.frames.dtype]}", f"-DNP={len(plan.pairs)}",
                   f"-DSHIFT={int(self.shift > 0)}", f"-DFUSE={int(self.fusion is not None)}",
                   f"-DKEEP={int(self.keep)}")
-        self.pair_kernels = {}
+        self.pair_programs = {}
         for p in plan.pairs:
             program = opencl_program(self.ctx, _source(), common + (f"-DSLEV={p.search_levels}",))
-            self.pair_kernels[p.search_levels] = _kernel(program, "pair_search")
+            self.pair_programs[p.search_levels] = program
         self.bank_kernel = _kernel(program, "bank_levels")
         self.pad_kernel = _kernel(program, "pad_strip")
         self.fuse_kernel = _kernel(program, "fuse_pairs")
 
     # ------------------------------------------------------------------ launches
     def run(self) -> DepthStack:
-        cl, queue, plan, dev = self.cl, self.queue, self.plan, self.dev
+        cl, plan, dev = self.cl, self.plan, self.dev
         self._buffers()
         self._programs()
         vw, ls = dev.vw, self.ls
@@ -376,72 +376,83 @@ class _Strips:
         # fuse_pairs keeps every pair's votes in private arrays: on CPUs PoCL puts a
         # work-group's private arrays on its thread's stack, so work-groups stay small there
         fuse_local = (4, 1) if dev.is_cpu else (min(dev.max_wg, 64), 1)
-        fuse_cols = -(-(-(-self.width // vw)) // fuse_local[0]) * fuse_local[0]
+        vectors = -(-self.width // vw)
+        fuse_cols = -(-vectors // fuse_local[0]) * fuse_local[0]
         height = self.height
+        # every argument is set once; per strip only the rows change (pyopencl's call syntax
+        # would set all thirty arguments of each of a strip's launches again)
+        self.pad_kernel.set_args(
+            self.raw_b, np.int32(height), np.int32(self.width), self.order_b, self.rows_b,
+            np.int32(0), self.cols_b, np.float32(self.scale), self.src_b,
+            np.int32(self.src_rows), np.int32(self.src_cols))
+        self.bank_kernel.set_args(
+            self.src_b, np.int32(self.src_rows), np.int32(self.src_cols), np.int32(self.pad),
+            self.zf_b, self.zl_b, self.taps_b, self.off_b, self.rad_b, self.sb_b, self.sl_b,
+            self.lev_b, np.int32(self.lev_rows), vloc)
+        base, nl = self.slot_base, self.slot_levels
+        searches = {}
+        for index, p in enumerate(plan.pairs):
+            kernel = cl.Kernel(self.pair_programs[p.search_levels], "pair_search")
+            kernel.set_args(
+                self.lev_b, np.int32(self.lev_rows),
+                np.int32(base[p.i]), np.int32(nl[p.i]), np.int32(base[p.j]), np.int32(nl[p.j]),
+                np.int32(p.n_neg),
+                np.int32(base[p.j]), np.int32(nl[p.j]), np.int32(base[p.i]), np.int32(nl[p.i]),
+                np.int32(p.n_pos),
+                self.var_b, self.idt_b, self.kt_b, np.int32(self.n_cells),
+                np.float32(self.inv_cell), np.float32(p.alpha), np.float32(p.beta),
+                np.float32(plan.noise_floor), np.float32(plan.noise_var),
+                np.float32(min(p.inv_span2, 3e38)), np.int32(0), np.int32(rows_per_group),
+                *self.ring_b, np.int32(0), np.int32(self.ring),
+                np.int32(index * self.ring * self.ring_stride), np.int32(self.ring_stride),
+                reach[index], scratch,
+                nz_local, nz_local, vf_local, vf_local, mz_local, mz_local, bounds_local)
+            searches[index] = kernel
+        self._fuse_args()
         fused_to = 0
         for y0 in range(0, height, self.rows):
             y1 = min(height, y0 + self.rows)
-            self._timed("pad", self.pad_kernel)(
-                            queue, (self.src_cols, self.src_rows, len(order)), None,
-                            self.raw_b, np.int32(height), np.int32(self.width), self.order_b,
-                            self.rows_b, np.int32(y0), self.cols_b, np.float32(self.scale),
-                            self.src_b, np.int32(self.src_rows), np.int32(self.src_cols))
+            self.pad_kernel.set_arg(5, np.int32(y0))
+            self._enqueue("pad", self.pad_kernel, (self.src_cols, self.src_rows, len(order)),
+                          None)
             out_rows = y1 - y0
             groups = -(-out_rows // rows_per_group)
             blurred: set[int] = set()
             for index in pair_order:
                 p = plan.pairs[index]
-                # a frame's levels are made just before the first pair that reads them, so
-                # that pairs mostly read levels that are still in cache
+                # a frame's levels are made just before the first pair that reads them
                 for f in (p.i, p.j):
                     if f in blurred:
                         continue
                     blurred.add(f)
-                    self._timed("bank", self.bank_kernel)(
-                        queue, (self.lev_cols // vw, self.lev_rows // BANK_ROWS, plan.need[f]),
-                        (self.bank_ls, 1, 1),
-                        self.src_b, np.int32(self.src_rows), np.int32(self.src_cols),
-                        np.int32(self.pad), self.zf_b, self.zl_b, self.taps_b, self.off_b,
-                        self.rad_b, self.sb_b, self.sl_b, self.lev_b, np.int32(self.lev_rows),
-                        vloc, global_offset=(0, 0, self.planes.plane_of[f]))
-                base, nl = self.slot_base, self.slot_levels
-                self._timed("search", self.pair_kernels[p.search_levels])(
-                    queue, (self.n_blocks * ls // vw, groups), (ls // vw, 1),
-                    self.lev_b, np.int32(self.lev_rows),
-                    np.int32(base[p.i]), np.int32(nl[p.i]), np.int32(base[p.j]),
-                    np.int32(nl[p.j]), np.int32(p.n_neg),
-                    np.int32(base[p.j]), np.int32(nl[p.j]), np.int32(base[p.i]),
-                    np.int32(nl[p.i]), np.int32(p.n_pos),
-                    self.var_b, self.idt_b, self.kt_b, np.int32(self.n_cells),
-                    np.float32(self.inv_cell), np.float32(p.alpha), np.float32(p.beta),
-                    np.float32(plan.noise_floor), np.float32(plan.noise_var),
-                    np.float32(min(p.inv_span2, 3e38)),
-                    np.int32(out_rows), np.int32(rows_per_group),
-                    *self.ring_b, np.int32(y0), np.int32(self.ring),
-                    np.int32(index * self.ring * self.ring_stride), np.int32(self.ring_stride),
-                    reach[index], scratch,
-                    nz_local, nz_local, vf_local, vf_local, mz_local, mz_local, bounds_local)
+                    self._enqueue(
+                        "bank", self.bank_kernel,
+                        (self.lev_cols // vw, self.lev_rows // BANK_ROWS, plan.need[f]),
+                        (self.bank_ls, 1, 1), (0, 0, self.planes.plane_of[f]))
+                kernel = searches[index]
+                kernel.set_arg(22, np.int32(out_rows))
+                kernel.set_arg(27, np.int32(y0))
+                self._enqueue("search", kernel, (self.n_blocks * ls // vw, groups),
+                              (ls // vw, 1))
             # rows whose windows, shifted by up to R rows, are all searched now
             ready = height if y1 == height else y1 - self.shift
             if ready > fused_to:
-                self._fuse(fused_to, ready, fuse_cols, fuse_local)
+                self.fuse_kernel.set_arg(7, np.int32(fused_to))
+                self._enqueue("fuse", self.fuse_kernel, (fuse_cols, ready - fused_to),
+                              fuse_local)
                 fused_to = ready
         return self._results()
 
-    def _timed(self, stage: str, kernel: Any) -> Any:
-        """``kernel``, recording its event under ``stage`` when the call is profiled."""
-        if self.events is None:
-            return kernel
-
-        def launch(*args: Any, **kwargs: Any) -> Any:
-            event = kernel(*args, **kwargs)
+    def _enqueue(self, stage: str, kernel: Any, size: tuple[int, ...],
+                 local: tuple[int, ...] | None, offset: tuple[int, ...] | None = None) -> None:
+        """Launch ``kernel``; its event is kept under ``stage`` when the call is profiled."""
+        event = self.cl.enqueue_nd_range_kernel(self.queue, kernel, size, local,
+                                                global_work_offset=offset)
+        if self.events is not None:
             self.events.append((stage, event))
-            return event
 
-        return launch
-
-    def _fuse(self, y_first: int, y_end: int, cols: int,
-              local: tuple[int, int] | None) -> None:
+    def _fuse_args(self) -> None:
+        """The arguments of fuse_pairs (its first row is set per launch)."""
         params, fusion = self.params, self.fusion
         out = self.out_b
         if fusion is not None:
@@ -454,10 +465,9 @@ class _Strips:
             lo_hi = lo_lo = inv_width = np.float32(0)
             bins, min_conf = np.int32(1), np.float32(0)
         d = self.dummy_b
-        self._timed("fuse", self.fuse_kernel)(
-            self.queue, (cols, y_end - y_first), local,
+        self.fuse_kernel.set_args(
             *self.ring_b, np.int32(self.ring), np.int32(self.ring_stride),
-            np.int32(self.height), np.int32(self.width), np.int32(y_first),
+            np.int32(self.height), np.int32(self.width), np.int32(0),
             np.float32(params.window_switch_noise * self.noise_sigma**2),
             np.float32(1.0 + params.window_switch_margin), self.map_b,
             lo_hi, lo_lo, inv_width, bins, min_conf,
