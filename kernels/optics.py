@@ -255,3 +255,244 @@ def object_pixel_size_mm(pixel_size_mm: float, magnification: float = 1.0) -> fl
     """
     return _positive("optics.pixel_size_mm", pixel_size_mm) / _positive(
         "optics.magnification", magnification)
+
+
+# ---------------------------------------------------------------------------------------------
+# Structured light (seed 002): the projector's defocus as the camera sees it, and the
+# calibration curve that turns a fitted stripe blur into depth.
+
+FOCUS_SIDES = ("near", "far")
+BLUR_DEPTH_MODELS = ("thin-lens", "spline")
+
+
+@dataclass(frozen=True)
+class ProjectorDefocus:
+    """Blur of a projected pattern against depth: ``σ² = a²(1/D − 1/D_p)² + σ0²`` (px).
+
+    Seed 002, Eq. 1-4 applied to the projector's lens: a projector focused at ``D_p`` with
+    aperture radius ``A`` lights a point at distance ``D`` with a disc of radius
+    ``A·|D − D_p|/D_p`` on the object. The camera looks along the projector's axis (the beam
+    splitter of §3.2), so with focal length ``f_px`` in pixels it sees that disc as
+    ``A·f_px·|1/D_p − 1/D|`` px: the pattern's blur is linear in ``1/D`` on each side of the
+    focus, and the camera's own magnification cancels. ``a`` is that product times the
+    Gaussian spread per unit disc radius (:meth:`from_aperture`); ``σ0`` is a floor for
+    whatever blurs a focused pattern too (the projector's pixels, diffraction).
+    """
+
+    focus_distance_mm: float
+    blur_coefficient: float
+    blur_floor: float = 0.0
+
+    def __post_init__(self) -> None:
+        _positive("projector.focus_distance_mm", self.focus_distance_mm)
+        _positive("projector.blur_coefficient", self.blur_coefficient)
+        if not (math.isfinite(self.blur_floor) and self.blur_floor >= 0):
+            raise OpticsError("projector.blur_floor",
+                              f"must be finite and >= 0, got {self.blur_floor!r}")
+
+    @classmethod
+    def from_aperture(cls, focus_distance_mm: float, aperture_radius_mm: float,
+                      focal_length_px: float, spread_per_radius: float = 0.5,
+                      blur_floor: float = 0.0) -> ProjectorDefocus:
+        """``a = κ·A·f_px``; ``κ = 1/2`` is the per-axis standard deviation of a uniform disc
+        of unit radius (the pillbox of §4.4 and its Gaussian of equal variance)."""
+        a = (_positive("projector.aperture_radius_mm", aperture_radius_mm)
+             * _positive("camera.focal_length_px", focal_length_px)
+             * _positive("spread_per_radius", spread_per_radius))
+        return cls(focus_distance_mm, a, blur_floor)
+
+    def sigma(self, depth_mm: ArrayLike) -> NDArray[np.float64]:
+        """``σ(D)`` in pixels."""
+        d = self.blur_coefficient * (1.0 / np.asarray(depth_mm, dtype=np.float64)
+                                     - 1.0 / self.focus_distance_mm)
+        return np.sqrt(d * d + self.blur_floor**2)
+
+    def side(self, working_range: tuple[float, float]) -> str:
+        """Which side of the focus a working range lies on; a range across it is an error.
+
+        ``σ`` is the same at ``1/D_p ± δ``, so a range that holds ``D_p`` gives every blur two
+        depths; it must lie on one side (touching the focus is allowed).
+        """
+        lo, hi = sorted(float(x) for x in working_range)
+        if lo >= self.focus_distance_mm:
+            return "far"
+        if hi <= self.focus_distance_mm:
+            return "near"
+        raise OpticsError(
+            "depth_range_mm",
+            f"the working range [{lo:g}, {hi:g}] mm holds the projector's focus at "
+            f"{self.focus_distance_mm:.4g} mm, where the blur is the same on both sides; "
+            "the range must lie on one side of it")
+
+    def depth_from_sigma(self, sigma_px: ArrayLike, side: str) -> NDArray[np.float64]:
+        """``1/D = 1/D_p ∓ √(σ² − σ0²)/a`` (``−`` beyond the focus); NaN for no real depth.
+
+        A blur below the floor is put at the focus.
+        """
+        if side not in FOCUS_SIDES:
+            raise OpticsError("side", f"must be one of {FOCUS_SIDES}, got {side!r}")
+        s = np.asarray(sigma_px, dtype=np.float64)
+        defocus = np.sqrt(np.clip(s * s - self.blur_floor**2, 0.0, None)) / self.blur_coefficient
+        sign = -1.0 if side == "far" else 1.0
+        u = 1.0 / self.focus_distance_mm + sign * defocus
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(u > 0, 1.0 / u, np.nan)
+
+
+def _calibration_samples(depth_mm: ArrayLike, sigma_px: ArrayLike,
+                         weights: ArrayLike | None) -> tuple[NDArray, NDArray, NDArray]:
+    """Calibration samples merged per distinct depth: depths ascending, weighted mean blur."""
+    d = np.asarray(depth_mm, dtype=np.float64).ravel()
+    s = np.asarray(sigma_px, dtype=np.float64).ravel()
+    w = np.ones_like(d) if weights is None else np.asarray(weights, np.float64).ravel()
+    if not (d.shape == s.shape == w.shape):
+        raise OpticsError("calibration", "depths, blurs and weights differ in length")
+    ok = np.isfinite(d) & np.isfinite(s) & np.isfinite(w) & (w > 0) & (d > 0)
+    d, s, w = d[ok], s[ok], w[ok]
+    depths, inverse = np.unique(d, return_inverse=True)
+    if len(depths) < 3:
+        raise OpticsError("calibration", f"needs frames at 3 or more distinct depths with a "
+                                         f"measured blur, has {len(depths)}")
+    wsum = np.bincount(inverse, w)
+    return depths, np.bincount(inverse, w * s) / wsum, wsum
+
+
+def fit_projector_defocus(depth_mm: ArrayLike, sigma_px: ArrayLike,
+                          weights: ArrayLike | None = None) -> ProjectorDefocus:
+    """Least-squares fit of :class:`ProjectorDefocus` to calibration blurs of a flat target.
+
+    In ``u = 1/D`` the model is ``σ = √(a²(u − u_p)² + σ0²)``: for each focus ``u_p`` on a grid
+    around the samples ``a`` follows by linear least squares (no floor), the best grid point
+    starts a bounded nonlinear fit of ``(a, u_p, σ0)``. Samples at one depth are merged first.
+    """
+    from scipy.optimize import least_squares
+
+    depths, sigmas, w = _calibration_samples(depth_mm, sigma_px, weights)
+    u = 1.0 / depths
+    span = float(u.max() - u.min())
+    best = None
+    for up in np.linspace(u.min() - 3 * span, u.max() + 3 * span, 601):
+        x = np.abs(u - up)
+        den = float(np.sum(w * x * x))
+        if den <= 0:
+            continue
+        a = float(np.sum(w * x * sigmas)) / den
+        sse = float(np.sum(w * (a * x - sigmas) ** 2))
+        if a > 0 and (best is None or sse < best[0]):
+            best = (sse, a, up)
+    if best is None:
+        raise OpticsError("calibration", "the calibration blurs fit no projector focus")
+    scale = math.sqrt(np.mean(w))
+
+    def residual(p: NDArray) -> NDArray:
+        a, up, floor = p
+        return np.sqrt(w) / scale * (np.sqrt((a * (u - up)) ** 2 + floor**2) - sigmas)
+
+    start = np.array([best[1], best[2], 0.05 * float(sigmas.min())])
+    fit = least_squares(residual, start, bounds=([1e-12, -np.inf, 0.0], [np.inf, np.inf, np.inf]),
+                        x_scale=np.array([best[1], span, 0.1]), xtol=1e-12, ftol=1e-12)
+    a, up, floor = (float(v) for v in fit.x)
+    if up <= 0:
+        raise OpticsError("calibration", "the fitted projector focus lies beyond infinity; "
+                                         "the calibration blurs do not follow the thin lens")
+    return ProjectorDefocus(1.0 / up, a, floor)
+
+
+@dataclass(frozen=True)
+class ThinLensBlurCurve:
+    """Depth from blur by the thin-lens projector model, on the working range's side of focus."""
+
+    defocus: ProjectorDefocus
+    side: str
+    model = "thin-lens"
+
+    def sigma(self, depth_mm: ArrayLike) -> NDArray[np.float64]:
+        return self.defocus.sigma(depth_mm)
+
+    def depth_from_sigma(self, sigma_px: ArrayLike) -> NDArray[np.float64]:
+        return self.defocus.depth_from_sigma(sigma_px, self.side)
+
+    def describe(self) -> dict[str, float | str]:
+        return {"model": self.model, "side": self.side,
+                "focus_distance_mm": self.defocus.focus_distance_mm,
+                "blur_coefficient_px_mm": self.defocus.blur_coefficient,
+                "blur_floor_px": self.defocus.blur_floor}
+
+
+@dataclass(frozen=True)
+class SplineBlurCurve:
+    """Depth from blur by monotone (PCHIP) interpolation of the calibration samples.
+
+    Interpolates ``1/D`` against ``σ``, where the thin lens makes the curve nearly straight,
+    and extends it straight beyond the outermost samples (their end slopes).
+    """
+
+    depth_mm: tuple[float, ...]
+    sigma_px: tuple[float, ...]
+    model = "spline"
+
+    def __post_init__(self) -> None:
+        s = np.diff(np.asarray(self.sigma_px))
+        if len(self.depth_mm) < 2 or not (np.all(s > 0) or np.all(s < 0)):
+            raise OpticsError("calibration", "the spline needs blurs strictly monotone in depth")
+
+    def _curve(self, x: NDArray, y: NDArray, at: ArrayLike) -> NDArray[np.float64]:
+        from scipy.interpolate import PchipInterpolator
+
+        order = np.argsort(x)
+        x, y = x[order], y[order]
+        at = np.asarray(at, dtype=np.float64)
+        inside = PchipInterpolator(x, y, extrapolate=True)(np.clip(at, x[0], x[-1]))
+        lo = (y[1] - y[0]) / (x[1] - x[0])
+        hi = (y[-1] - y[-2]) / (x[-1] - x[-2])
+        return inside + np.where(at < x[0], lo * (at - x[0]), 0.0) + np.where(
+            at > x[-1], hi * (at - x[-1]), 0.0)
+
+    def sigma(self, depth_mm: ArrayLike) -> NDArray[np.float64]:
+        u = 1.0 / np.asarray(self.depth_mm)
+        return self._curve(u, np.asarray(self.sigma_px), 1.0 / np.asarray(depth_mm, np.float64))
+
+    def depth_from_sigma(self, sigma_px: ArrayLike) -> NDArray[np.float64]:
+        u = self._curve(np.asarray(self.sigma_px), 1.0 / np.asarray(self.depth_mm), sigma_px)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(u > 0, 1.0 / u, np.nan)
+
+    def describe(self) -> dict[str, object]:
+        return {"model": self.model, "depth_mm": list(self.depth_mm),
+                "sigma_px": list(self.sigma_px)}
+
+
+BlurDepthCurve = ThinLensBlurCurve | SplineBlurCurve
+
+
+def calibrate_blur_depth(depth_mm: ArrayLike, sigma_px: ArrayLike,
+                         working_range: tuple[float, float], model: str = "thin-lens",
+                         weights: ArrayLike | None = None) -> BlurDepthCurve:
+    """The blur → depth curve from calibration blurs of a flat target (seed 002 §4.6).
+
+    ``thin-lens`` (the default) fits :class:`ProjectorDefocus` and inverts it on the working
+    range's side of the focus; a range across the focus raises. ``spline`` interpolates the
+    samples that bracket the working range, which must be strictly monotone there. Either way
+    a blur that two depths of the range share is refused: there is no side-of-focus guess.
+    """
+    if model not in BLUR_DEPTH_MODELS:
+        raise OpticsError("model", f"must be one of {BLUR_DEPTH_MODELS}, got {model!r}")
+    lo, hi = sorted(float(x) for x in working_range)
+    if not (0 < lo < hi and math.isfinite(hi)):
+        raise OpticsError("depth_range_mm", f"needs 0 < near < far, got {working_range!r}")
+    depths, sigmas, w = _calibration_samples(depth_mm, sigma_px, weights)
+    if model == "thin-lens":
+        defocus = fit_projector_defocus(depths, sigmas, w)
+        return ThinLensBlurCurve(defocus, defocus.side((lo, hi)))
+    # the samples inside the range and the nearest one beyond each end
+    first = max(int(np.searchsorted(depths, lo, side="right")) - 1, 0)
+    last = min(int(np.searchsorted(depths, hi, side="left")), len(depths) - 1)
+    d, s = depths[first : last + 1], sigmas[first : last + 1]
+    step = np.diff(s)
+    if len(d) < 2 or not (np.all(step > 0) or np.all(step < 0)):
+        pairs = ", ".join(f"{a:g} mm: {b:.3f} px" for a, b in zip(d, s, strict=True))
+        raise OpticsError(
+            "calibration",
+            f"the blur is not monotone in depth over the working range [{lo:g}, {hi:g}] mm "
+            f"({pairs}); the range must lie on one side of the projector's focus")
+    return SplineBlurCurve(tuple(float(x) for x in d), tuple(float(x) for x in s))
