@@ -83,6 +83,10 @@ class Camera:
     def focal_length_px(self) -> float:
         return self.focal_length_mm / self.pixel_size_mm
 
+    def mm_per_px(self, depth_mm: float) -> float:
+        """Lateral size of a pixel on an object at ``depth_mm`` (pinhole)."""
+        return self.pixel_size_mm * depth_mm / self.focal_length_mm
+
     def blur(self, depth_mm: NDArray) -> NDArray[np.float64]:
         """The camera's own PSF spread (px) at each depth; zero for a sharp camera."""
         if self.focus_distance_mm is None:
@@ -130,13 +134,15 @@ def stripe_pattern(sigma_px: NDArray, centre0: float, period_px: float, duty: fl
 
 
 def scene_depth(scene: str, shape: tuple[int, int], working_range: tuple[float, float],
-                plane_mm: float | None = None) -> NDArray[np.float64]:
-    """Depth (mm) of a scene inside ``working_range``.
+                mm_per_px: float, plane_mm: float | None = None) -> NDArray[np.float64]:
+    """Depth (mm) of a scene inside ``working_range``; ``mm_per_px`` is the lateral size of a
+    pixel on the object (:meth:`Camera.mm_per_px`), so that shapes keep their proportions.
 
     ``staircase``: the seed's 4 cm stair (§4.6), four 10 mm steps (five treads across x, the
     top one nearest), centred in the range; ``plane``: fronto-parallel at ``plane_mm`` (default
     mid-range); ``tilted``: a plane sloping in x and y over 80 % of the range; ``dome``: a
-    spherical cap, its apex nearest, over 80 % of the range; ``waves``: an egg-box surface.
+    spherical cap on the far end of the range, its base radius 48 % of the shorter image side
+    and its height half that (at most 80 % of the range); ``waves``: an egg-box surface.
     """
     h, w = shape
     lo, hi = sorted(working_range)
@@ -154,8 +160,12 @@ def scene_depth(scene: str, shape: tuple[int, int], working_range: tuple[float, 
         v = y / max(h - 1, 1) - 0.5
         return mid + 0.8 * span * (0.7 * u + 0.3 * v)
     if scene == "dome":
-        r2 = ((y - (h - 1) / 2) ** 2 + (x - (w - 1) / 2) ** 2) / (0.48 * min(h, w)) ** 2
-        return mid + 0.4 * span - 0.8 * span * np.sqrt(np.clip(1.0 - r2, 0.0, None))
+        base = 0.48 * min(h, w) * mm_per_px
+        height = min(0.5 * base, 0.8 * span)
+        radius = (base**2 + height**2) / (2 * height)
+        r2 = ((y - (h - 1) / 2) ** 2 + (x - (w - 1) / 2) ** 2) * mm_per_px**2
+        cap = np.sqrt(np.clip(radius**2 - r2, 0.0, None)) - (radius - height)
+        return mid + 0.4 * span - np.clip(cap, 0.0, None)
     if scene == "waves":
         period = min(h, w) / 2
         return mid + 0.4 * span * np.sin(2 * np.pi * x / period) * np.cos(2 * np.pi * y / period)

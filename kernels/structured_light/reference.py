@@ -27,9 +27,9 @@ changes with depth (Eq. 13-14: ``I = I0 ∗ h(e, u)``). Per frame:
    residual (RMS) and the standard error of ``σ`` from the Jacobian, which gives its confidence.
 5. **Weighted overlapping-pixel fusion** (§4.5): the seed spreads each stripe's depth over a
    1×3 mask, highest at the centre, and averages overlapping pixels of the shifted patterns.
-   Here the mask is a tent as wide as the largest gap between stripe centres of all phases, so
-   that every pixel the pattern reaches gets a value, and each stripe's weight is its fit
-   confidence.
+   Here each stripe edge's blur is spread with a tent, at least as wide as the largest gap
+   between the stripe edges of all phases, so that every pixel the pattern reaches gets a
+   value, and each edge's weight is its fit confidence.
 
 Depth then comes from the fused ``σ`` through the calibration curve of
 :func:`kernels.optics.calibrate_blur_depth` (§4.6).
@@ -90,8 +90,10 @@ class FitParams:
     along a stripe (odd); ``max_iterations`` and ``tolerance`` (px: an accepted step moving
     ``σ`` and the centre by less ends the fit); ``sigma_min`` (px) and ``sigma_max`` (periods):
     the range of ``σ``; ``min_contrast``: the seed's contrast criterion; ``sigma_scale`` (px): the
-    standard error of ``σ`` at which a fit's confidence is ½; ``spread``: the fusion tent's
-    half-width in units of the largest gap between stripe centres.
+    standard error of ``σ`` at which a fit's confidence is ½; ``tent``: the fusion tent's
+    half-width in periods (widened where the stripe edges of all frames leave a larger gap);
+    ``outlier``: how many standard errors from the fused median an edge's ``σ`` may lie and
+    still count.
     """
 
     window: float = 0.5
@@ -102,7 +104,8 @@ class FitParams:
     sigma_max: float = 0.35
     min_contrast: float = 0.05
     sigma_scale: float = 0.05
-    spread: float = 1.0
+    tent: float = 0.5
+    outlier: float = 4.0
 
     def __post_init__(self) -> None:
         checks = {
@@ -110,7 +113,7 @@ class FitParams:
             "max_iterations": self.max_iterations >= 1, "tolerance": self.tolerance > 0,
             "sigma_min": self.sigma_min > 0, "sigma_max": self.sigma_max > 0,
             "min_contrast": 0 <= self.min_contrast < 1, "sigma_scale": self.sigma_scale > 0,
-            "spread": self.spread >= 0.5,
+            "tent": self.tent > 0, "outlier": self.outlier > 0,
         }
         for name, ok in checks.items():
             if not ok:
@@ -129,6 +132,11 @@ class FitParams:
         """Most pixels a profile can hold: the integers in ``[m − h, m + h]``."""
         return int(math.floor(2 * self.half_window(pattern))) + 1
 
+    def tent_reach(self, pattern: StripePattern) -> float:
+        """The widest the fusion tent can be: ``tent`` periods, or the largest gap between the
+        edges of one frame's stripes."""
+        return max(self.tent, pattern.duty, 1.0 - pattern.duty) * pattern.period_px
+
     def neighbours(self, pattern: StripePattern) -> int:
         """Stripes on each side whose edges can reach a profile (within ``TAIL·σ_max``)."""
         reach = (self.half_window(pattern) + 0.5 * pattern.width_px
@@ -139,12 +147,12 @@ class FitParams:
 def halo(pattern: StripePattern, params: FitParams) -> int:
     """Pixels a tile must borrow on each side so that its interior equals the whole image's.
 
-    A pixel takes values from stripes up to the tent's half-width away (at most
-    ``spread·period`` or the half-window), whose profiles reach ``half_window`` further; along
-    the stripes the averaging reaches ``(along − 1)/2``.
+    A pixel takes values from stripe edges up to the tent's reach away; their stripe's centre
+    lies half a stripe width further, and its profile reaches ``half_window`` beyond that.
+    Along the stripes the averaging reaches ``(along − 1)/2``.
     """
-    h = params.half_window(pattern)
-    across = max(params.spread * pattern.period_px, h) + h + 1.0
+    across = (params.tent_reach(pattern) + 0.5 * pattern.width_px
+              + params.half_window(pattern) + 1.0)
     return int(math.ceil(max(across, (params.along - 1) / 2)))
 
 
@@ -319,7 +327,7 @@ def stripe_windows(width: int, centre0: float, pattern: StripePattern, params: F
     """The stripes whose fusion tent can reach columns ``x0 .. x0 + width − 1``, and their
     profile windows (the integers within ``half_window`` of the centre, inside the tile)."""
     p = pattern.period_px
-    reach = max(params.spread * p, params.half_window(pattern)) + 1.0
+    reach = params.tent_reach(pattern) + 0.5 * pattern.width_px + 1.0
     first = math.ceil((x0 - reach - centre0) / p)
     last = math.floor((x0 + width - 1 + reach - centre0) / p)
     k = np.arange(first, max(last, first - 1) + 1)
@@ -346,44 +354,50 @@ def _ramp_free_integral(t: NDArray) -> NDArray:
     return _phi(t) - a * ndtr(-a)
 
 
-def pattern_edges(shift: ArrayLike, pattern: StripePattern,
-                  neighbours: int) -> tuple[NDArray, NDArray]:
-    """Edge positions (relative to the nominal centre) of the stripe shifted by ``shift`` and
-    its ``neighbours`` on each side, ``(..., E)``, and their signs (+1 rising, −1 falling)."""
+def pattern_edges(pattern: StripePattern, neighbours: int) -> tuple[NDArray, NDArray, NDArray]:
+    """Nominal edge positions (relative to the stripe's centre) of a stripe and its
+    ``neighbours`` on each side, their signs (+1 rising, −1 falling) and sides (0: left of
+    the centre, blurred by ``σ_left``; 1: right, ``σ_right``)."""
     k = np.arange(-neighbours, neighbours + 1) * pattern.period_px
     half = 0.5 * pattern.width_px
-    s = np.asarray(shift, np.float64)[..., None]
-    edges = np.concatenate([s + k - half, s + k + half], axis=-1)
+    edges = np.concatenate([k - half, k + half])
     signs = np.concatenate([np.ones(len(k)), -np.ones(len(k))])
-    return edges, signs
+    return edges, signs, (edges > 0).astype(np.int64)
 
 
-def stripe_profile(offsets: ArrayLike, shift: ArrayLike, sigma: ArrayLike,
-                   pattern: StripePattern, neighbours: int) -> tuple[NDArray, NDArray, NDArray]:
-    """``S`` at pixels ``offsets`` px from the nominal centre, ``∂S/∂shift`` and ``∂S/∂σ``.
+def stripe_profile(offsets: ArrayLike, shift: ArrayLike, sigma_left: ArrayLike,
+                   sigma_right: ArrayLike, pattern: StripePattern,
+                   neighbours: int) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """``S`` at pixels ``offsets`` px from the nominal centre and ``∂S/∂(shift, σ_l, σ_r)``.
 
-    ``S`` is the box pattern convolved with a unit-area Gaussian of spread ``σ`` (Eq. 16) and
-    averaged over each pixel; ``offsets`` ``(..., L)``, ``shift`` and ``sigma`` ``(...)``. With
-    ``u`` a pixel's lower end less the edge and ``t = u/σ``: ``∂E/∂e = −(Φ(t₊) − Φ(t₋))`` and
-    ``∂E/∂σ = φ(t₊) − φ(t₋)``.
+    ``S`` is the box pattern shifted by ``shift``, convolved with a unit-area Gaussian (Eq. 16)
+    and averaged over each pixel; the edges left of the stripe's centre have spread ``σ_l``,
+    those right of it ``σ_r`` (each edge measures the blur where it lies, so a depth step
+    between a stripe's edges does not spoil its fit). ``offsets`` ``(..., L)``, the rest
+    ``(...)``. With ``u`` a pixel's lower end less the edge and ``t = u/σ``:
+    ``∂E/∂e = −(Φ(t₊) − Φ(t₋))`` and ``∂E/∂σ = φ(t₊) − φ(t₋)``.
     """
-    edges, signs = pattern_edges(shift, pattern, neighbours)
-    s = np.asarray(sigma, np.float64)[..., None, None]
+    nominal, signs, side = pattern_edges(pattern, neighbours)
+    edges = np.asarray(shift, np.float64)[..., None] + nominal
+    spreads = np.stack([np.asarray(sigma_left, np.float64),
+                        np.asarray(sigma_right, np.float64)], axis=-1)[..., side]
+    s = spreads[..., None, :]
     u_lo = np.asarray(offsets, np.float64)[..., :, None] - 0.5 - edges[..., None, :]
     t_lo, t_hi = u_lo / s, (u_lo + 1.0) / s
     e = np.clip(u_lo + 1.0, 0.0, 1.0) + s * (_ramp_free_integral(t_hi) - _ramp_free_integral(t_lo))
     d_edge = -(ndtr(t_hi) - ndtr(t_lo))
-    d_sigma = _phi(t_hi) - _phi(t_lo)
-    return e @ signs, d_edge @ signs, d_sigma @ signs
+    d_sigma = (_phi(t_hi) - _phi(t_lo)) * signs
+    return (e @ signs, d_edge @ signs, d_sigma @ (side == 0).astype(np.float64),
+            d_sigma @ (side == 1).astype(np.float64))
 
 
 def profile_model(offsets: ArrayLike, theta: NDArray, pattern: StripePattern,
                   neighbours: int) -> tuple[NDArray, NDArray]:
-    """``b + c·S`` for ``theta = (b, c, shift, σ)`` ``(..., 4)``; its Jacobian ``(..., L, 4)``."""
-    b, c, shift, sigma = (theta[..., k] for k in range(4))
-    s, ds_shift, ds_sigma = stripe_profile(offsets, shift, sigma, pattern, neighbours)
+    """``b + c·S`` for ``theta = (b, c, shift, σ_l, σ_r)`` ``(..., 5)``; Jacobian ``(…, L, 5)``."""
+    b, c, shift, sl, sr = (theta[..., k] for k in range(5))
+    s, d_shift, d_left, d_right = stripe_profile(offsets, shift, sl, sr, pattern, neighbours)
     c_ = c[..., None]
-    jac = np.stack([np.ones_like(s), s, c_ * ds_shift, c_ * ds_sigma], axis=-1)
+    jac = np.stack([np.ones_like(s), s, c_ * d_shift, c_ * d_left, c_ * d_right], axis=-1)
     return b[..., None] + c_ * s, jac
 
 
@@ -397,8 +411,8 @@ def locate_stripes(values: NDArray, offsets: NDArray, width_px: float) -> dict[s
     ``values`` ``(n, L)`` with NaN for missing pixels, ``offsets`` ``(n, L)``. The peak is the
     first largest sample, refined by a parabola through it and its neighbours; the edges are
     the first crossings of ``(max + min)/2`` on each side of the peak, interpolated linearly
-    between consecutive valid samples; ``slope`` is their mean steepness. ``centre`` is the
-    edges' midpoint, else one edge ∓ half the stripe width, else the peak.
+    between consecutive valid samples, with their steepness (``slope_left``, ``slope_right``).
+    ``centre`` is the edges' midpoint, else one edge ∓ half the stripe width, else the peak.
     """
     n, length = values.shape
     ok = np.isfinite(values)
@@ -440,15 +454,13 @@ def locate_stripes(values: NDArray, offsets: NDArray, width_px: float) -> dict[s
     centre = np.where(np.isfinite(left) & np.isfinite(right), 0.5 * (left + right),
                       np.where(np.isfinite(left), left + half,
                                np.where(np.isfinite(right), right - half, peak)))
-    slopes = np.stack([out["slope_left"], out["slope_right"]])
-    found = np.isfinite(slopes).sum(axis=0)
-    slope = np.where(found > 0, np.nansum(slopes, axis=0) / np.maximum(found, 1), np.nan)
-    return {"peak": peak, "left": left, "right": right, "centre": centre, "slope": slope,
+    return {"peak": peak, "left": left, "right": right, "centre": centre,
+            "slope_left": out["slope_left"], "slope_right": out["slope_right"],
             "max": vmax, "min": vmin, "samples": ok.sum(axis=1)}
 
 
 def _cholesky_solve(a: NDArray, b: NDArray) -> tuple[NDArray, NDArray]:
-    """Solve ``a x = b`` for symmetric ``a`` ``(n, 4, 4)`` by Cholesky; ``ok`` False where a
+    """Solve ``a x = b`` for symmetric ``a`` ``(n, m, m)`` by Cholesky; ``ok`` False where a
     pivot is not positive (the kernels factor the same way)."""
     n, m = a.shape[0], a.shape[1]
     low = np.zeros_like(a)
@@ -471,39 +483,53 @@ def _cholesky_solve(a: NDArray, b: NDArray) -> tuple[NDArray, NDArray]:
 
 @dataclass(frozen=True)
 class StripeFits:
-    """One Gaussian PSF fit per profile: arrays ``(rows, stripes)`` (float32; ``iterations``
-    int32). ``shift`` is the fitted centre less the nominal one (px); ``residual`` the RMS misfit
-    in normalised intensity; ``sigma_se`` the standard error of ``sigma``; ``confidence`` in
-    [0, 1], 0 for a profile that was not fitted or whose fit is not usable. Columns are the
-    stripes of ``windows``."""
+    """One Gaussian PSF fit per profile. ``sigma``, ``sigma_se`` (standard error) and
+    ``confidence`` are ``(rows, stripes, 2)``: the stripe's left and right edge; ``shift`` (the
+    fitted centre less the nominal one, px), ``amplitude``, ``base``, ``residual`` (RMS misfit in
+    normalised intensity) and ``iterations`` are ``(rows, stripes)``. float32 (iterations
+    int32); confidence in [0, 1], 0 for a profile that was not fitted or an edge whose fit is
+    not usable. Columns are the stripes of ``windows``."""
 
     sigma: NDArray[np.float32]
+    sigma_se: NDArray[np.float32]
+    confidence: NDArray[np.float32]
     shift: NDArray[np.float32]
     amplitude: NDArray[np.float32]
     base: NDArray[np.float32]
     residual: NDArray[np.float32]
-    sigma_se: NDArray[np.float32]
-    confidence: NDArray[np.float32]
     iterations: NDArray[np.int32]
     windows: StripeWindows
 
 
-FIELDS = ("sigma", "shift", "amplitude", "base", "residual", "sigma_se", "confidence")
+EDGE_FIELDS = ("sigma", "sigma_se", "confidence")
+STRIPE_FIELDS = ("shift", "amplitude", "base", "residual")
 
 
 def _initial(values: NDArray, offsets: NDArray, pattern: StripePattern, params: FitParams,
              sigma_lo: float, sigma_hi: float) -> tuple[NDArray, NDArray]:
-    """Starting ``theta`` from :func:`locate_stripes`, and which profiles are worth fitting."""
+    """Starting ``theta`` from :func:`locate_stripes`, and which profiles are worth fitting.
+
+    An edge of height ``c`` blurred by ``σ`` is ``c/(σ√2π)`` steep at its middle; an edge
+    without a crossing takes the other's spread, or ``P/8``.
+    """
     loc = locate_stripes(values, offsets, pattern.width_px)
     amplitude = loc["max"] - loc["min"]
+    spreads = []
     with np.errstate(invalid="ignore", divide="ignore"):
         contrast = amplitude / (np.abs(loc["max"]) + np.abs(loc["min"]))
-        sigma0 = np.where(loc["slope"] > 0,
-                          amplitude / (math.sqrt(2 * math.pi) * loc["slope"]),
-                          pattern.period_px / 8)
+        for side in ("left", "right"):
+            slope = loc[f"slope_{side}"]
+            spreads.append(np.where(slope > 0, amplitude / (math.sqrt(2 * math.pi) * slope),
+                                    np.nan))
+    left, right = spreads
+    left, right = (np.where(np.isfinite(left), left, np.where(np.isfinite(right), right,
+                                                              pattern.period_px / 8)),
+                   np.where(np.isfinite(right), right, np.where(np.isfinite(left), left,
+                                                                pattern.period_px / 8)))
     quarter = 0.25 * pattern.period_px
     theta = np.stack([loc["min"], amplitude, np.clip(loc["centre"], -quarter, quarter),
-                      np.clip(sigma0, sigma_lo, sigma_hi)], axis=-1)
+                      np.clip(left, sigma_lo, sigma_hi), np.clip(right, sigma_lo, sigma_hi)],
+                     axis=-1)
     fit = (loc["samples"] >= 6) & (amplitude > 0) & (contrast >= params.min_contrast)
     return theta, fit & np.all(np.isfinite(theta), axis=-1)
 
@@ -515,13 +541,13 @@ def fit_profiles(values: NDArray, offsets: NDArray, pattern: StripePattern,
 
     Each iteration tries ``δ = −(JᵀJ + λ·diag JᵀJ)⁻¹ Jᵀr``, clamped to ``σ ∈ [σ_min, σ_max]``,
     ``|shift| ≤ P/4``, ``c ≥ 1e-6``; it keeps the step if the squared misfit falls (``λ /= 10``)
-    and ends the fit when that step moved ``σ`` and the shift by less than ``tolerance``,
-    otherwise ``λ *= 10`` until ``λ > 10⁶``. The standard error of ``σ`` is
-    ``√(χ²/(n − p) · [(JᵀJ)⁻¹]_σσ)`` and the confidence ``1/(1 + (se/sigma_scale)²)``; a fit at
-    the upper bound of ``σ`` or with a vanishing amplitude has confidence 0.
+    and ends the fit when that step moved both spreads and the shift by less than
+    ``tolerance``; otherwise ``λ *= 10``, ending the fit past ``λ > 10⁶``. Each spread's standard
+    error is ``√(χ²/(n − p) · [(JᵀJ)⁻¹]_σσ)`` and its confidence ``1/(1 + (se/sigma_scale)²)``;
+    an edge at the upper bound of ``σ``, or a vanishing amplitude, has confidence 0.
 
     ``levels = (b, c)`` fixes the base and amplitude (known after normalisation, see
-    :func:`pattern_levels`) and fits ``p = 2`` unknowns: once the stripes are blurred into a
+    :func:`scene_levels`) and fits ``p = 3`` unknowns: once the stripes are blurred into a
     near-sinusoid their shape no longer tells ``σ`` from ``c``, only the known amplitude does.
     Fixed unknowns have identity rows in the normal equations and a zero gradient.
     """
@@ -534,8 +560,8 @@ def fit_profiles(values: NDArray, offsets: NDArray, pattern: StripePattern,
     w = ok.astype(np.float64)
     theta, fitted = _initial(values.astype(np.float64), offsets, pattern, params,
                              sigma_lo, sigma_hi)
-    theta = np.where(fitted[:, None], theta, np.array([0.0, 1.0, 0.0, sigma_lo]))
-    free = np.ones(4, bool)
+    theta = np.where(fitted[:, None], theta, np.array([0.0, 1.0, 0.0, sigma_lo, sigma_lo]))
+    free = np.ones(5, bool)
     if levels is not None:
         theta[:, 0], theta[:, 1] = levels
         free[:2] = False
@@ -550,8 +576,8 @@ def fit_profiles(values: NDArray, offsets: NDArray, pattern: StripePattern,
     lam = np.full(n, LAMBDA_START)
     done = ~fitted
     iterations = np.zeros(n, np.int32)
-    lower = np.array([-np.inf, 1e-6, -quarter, sigma_lo])
-    upper = np.array([np.inf, np.inf, quarter, sigma_hi])
+    lower = np.array([-np.inf, 1e-6, -quarter, sigma_lo, sigma_lo])
+    upper = np.array([np.inf, np.inf, quarter, sigma_hi, sigma_hi])
     for _ in range(params.max_iterations):
         active = ~done
         if not active.any():
@@ -559,13 +585,13 @@ def fit_profiles(values: NDArray, offsets: NDArray, pattern: StripePattern,
         iterations += active
         a = np.einsum("nli,nlj->nij", jac, jac) + fixed
         g = np.einsum("nli,nl->ni", jac, r)
-        damped = a + lam[:, None, None] * (np.eye(4) * np.maximum(
+        damped = a + lam[:, None, None] * (np.eye(5) * np.maximum(
             np.diagonal(a, axis1=1, axis2=2), 1e-12)[:, None, :])
         step, solved = _cholesky_solve(damped, -g)
         trial = np.clip(theta + np.where(solved[:, None], step, 0.0), lower, upper)
         r_t, jac_t, cost_t = evaluate(trial)
         better = active & solved & (cost_t < cost)
-        moved = np.maximum(np.abs(trial[:, 3] - theta[:, 3]), np.abs(trial[:, 2] - theta[:, 2]))
+        moved = np.abs(trial[:, 2:] - theta[:, 2:]).max(axis=1)
         theta = np.where(better[:, None], trial, theta)
         r = np.where(better[:, None], r_t, r)
         jac = np.where(better[:, None, None], jac_t, jac)
@@ -574,21 +600,25 @@ def fit_profiles(values: NDArray, offsets: NDArray, pattern: StripePattern,
         done |= (better & (moved < params.tolerance)) | (active & (lam > LAMBDA_MAX))
     samples = w.sum(axis=1)
     a = np.einsum("nli,nlj->nij", jac, jac) + fixed
-    unit = np.zeros((n, 4))
-    unit[:, 3] = 1.0
-    inv_col, invertible = _cholesky_solve(a, unit)
     dof = np.maximum(samples - free.sum(), 1)
+    se = np.empty((n, 2))
+    for side in (0, 1):
+        unit = np.zeros((n, 5))
+        unit[:, 3 + side] = 1.0
+        col, invertible = _cholesky_solve(a, unit)
+        var = col[:, 3 + side]
+        with np.errstate(invalid="ignore"):
+            se[:, side] = np.where(invertible & (var > 0), np.sqrt(cost / dof * np.abs(var)),
+                                   np.inf)
     with np.errstate(invalid="ignore"):
-        se = np.where(invertible & (inv_col[:, 3] > 0),
-                      np.sqrt(cost / dof * np.abs(inv_col[:, 3])), np.inf)
         residual = np.sqrt(cost / np.maximum(samples, 1))
-    usable = (fitted & np.all(np.isfinite(theta), axis=1) & (theta[:, 3] < sigma_hi * (1 - 1e-3))
-              & (theta[:, 1] > 2e-6) & np.isfinite(se))
+    usable = (fitted & np.all(np.isfinite(theta), axis=1) & (theta[:, 1] > 2e-6))[:, None] & (
+        theta[:, 3:] < sigma_hi * (1 - 1e-3)) & np.isfinite(se)
     confidence = np.where(usable, 1.0 / (1.0 + (se / params.sigma_scale) ** 2), 0.0)
     nan = np.where(fitted, 1.0, np.nan)
     return {"base": theta[:, 0] * nan, "amplitude": theta[:, 1] * nan,
-            "shift": theta[:, 2] * nan, "sigma": theta[:, 3] * nan,
-            "residual": residual * nan, "sigma_se": se * nan, "confidence": confidence,
+            "shift": theta[:, 2] * nan, "sigma": theta[:, 3:] * nan[:, None],
+            "residual": residual * nan, "sigma_se": se * nan[:, None], "confidence": confidence,
             "iterations": np.where(fitted, iterations, 0).astype(np.int32)}
 
 
@@ -617,15 +647,17 @@ def fit_stripes(image: ArrayLike, centre0: float, pattern: StripePattern, params
     length = params.max_samples(pattern)
     values, offsets = profile_samples(img, windows, length)
     if len(values) == 0:
-        empty = np.zeros((rows, windows.n), np.float32)
-        return StripeFits(*(empty,) * len(FIELDS), iterations=empty.astype(np.int32),
-                          windows=windows)
+        return StripeFits(*(np.zeros((rows, windows.n, 2), np.float32),) * 3,
+                          *(np.zeros((rows, windows.n), np.float32),) * 4,
+                          iterations=np.zeros((rows, windows.n), np.int32), windows=windows)
     parts = [fit_profiles(values[k : k + chunk], offsets[k : k + chunk], pattern, params,
                           levels) for k in range(0, len(values), chunk)]
-    merged = {key: np.concatenate([p[key] for p in parts]).reshape(rows, windows.n)
-              for key in parts[0]}
-    return StripeFits(**{k: merged[k].astype(np.float32) for k in FIELDS},
-                      iterations=merged["iterations"].astype(np.int32), windows=windows)
+    merged = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    edge = {k: merged[k].reshape(rows, windows.n, 2).astype(np.float32) for k in EDGE_FIELDS}
+    stripe = {k: merged[k].reshape(rows, windows.n).astype(np.float32) for k in STRIPE_FIELDS}
+    return StripeFits(**edge, **stripe,
+                      iterations=merged["iterations"].reshape(rows, windows.n).astype(np.int32),
+                      windows=windows)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -633,42 +665,122 @@ def fit_stripes(image: ArrayLike, centre0: float, pattern: StripePattern, params
 
 
 def tent_half_width(centres0: Sequence[float], pattern: StripePattern, params: FitParams) -> float:
-    """Half-width of the fusion tent: ``spread`` times the largest gap between neighbouring
-    stripe centres of ``centres0`` (so that every pixel is covered), and at least the profile's
-    own half-window (a fit speaks for the pixels it was fitted to)."""
-    phase = np.sort(np.mod(np.asarray(centres0, np.float64), pattern.period_px))
-    gaps = np.diff(np.append(phase, phase[0] + pattern.period_px))
-    return float(max(params.spread * gaps.max(), params.half_window(pattern)))
+    """Half-width of the fusion tent: ``tent`` periods, or the largest gap between the stripe
+    edges of the frames ``centres0`` if that is wider (so that every pixel is covered)."""
+    half = 0.5 * pattern.width_px
+    c = np.asarray(centres0, np.float64)
+    edges = np.sort(np.mod(np.concatenate([c - half, c + half]), pattern.period_px))
+    gaps = np.diff(np.append(edges, edges[0] + pattern.period_px))
+    return float(max(params.tent * pattern.period_px, gaps.max()))
 
 
-def splat_fits(fits: StripeFits, width: int, half_width: float,
-               x0: int = 0) -> tuple[NDArray, NDArray, NDArray]:
-    """Spread each fit over the columns within ``half_width`` of its stripe's centre with a
-    tent ``1 − |x − m|/half_width``: sums ``(Σ t·conf·σ, Σ t·conf, Σ t)`` per pixel, oriented."""
+@dataclass(frozen=True)
+class Contributions:
+    """What each stripe edge says about each pixel, ``(M, H, W)``: its ``sigma``, standard error
+    ``sigma_se``, ``tent`` weight and ``weight`` (tent times confidence, 0 for no edge)."""
+
+    sigma: NDArray[np.float32]
+    sigma_se: NDArray[np.float32]
+    tent: NDArray[np.float32]
+    weight: NDArray[np.float32]
+
+    def transposed(self) -> Contributions:
+        return Contributions(*(np.ascontiguousarray(a.transpose(0, 2, 1)) for a in (
+            self.sigma, self.sigma_se, self.tent, self.weight)))
+
+    @staticmethod
+    def stack(parts: Sequence[Contributions]) -> Contributions:
+        return Contributions(*(np.concatenate([getattr(p, k) for p in parts]) for k in (
+            "sigma", "sigma_se", "tent", "weight")))
+
+
+def edge_contributions(fits: StripeFits, width: int, half_width: float, pattern: StripePattern,
+                       x0: int = 0) -> Contributions:
+    """Each edge's fit spread over the columns within ``half_width`` of the edge's nominal
+    place with a tent ``1 − |x − e|/half_width`` (the seed's mask, §4.5), oriented.
+
+    Slice ``(side, q)`` holds, at column ``x``, the edge of that side ``q`` stripes from the
+    one nearest ``x``.
+    """
     rows = fits.sigma.shape[0]
-    num = np.zeros((rows, width))
-    den = np.zeros((rows, width))
-    tents = np.zeros((rows, width))
-    conf = fits.confidence.astype(np.float64)
-    sigma = np.where(conf > 0, fits.sigma, 0.0).astype(np.float64)
-    cols = np.arange(width) + x0
-    for j, m in enumerate(fits.windows.centre):
-        lo, hi = max(math.ceil(m - half_width) - x0, 0), min(math.floor(m + half_width) - x0,
-                                                               width - 1)
-        if hi < lo:
-            continue
-        tent = np.clip(1.0 - np.abs(cols[lo : hi + 1] - m) / half_width, 0.0, None)
-        wc = conf[:, j : j + 1] * tent[None, :]
-        num[:, lo : hi + 1] += wc * sigma[:, j : j + 1]
-        den[:, lo : hi + 1] += wc
-        tents[:, lo : hi + 1] += tent[None, :]
-    return num, den, tents
+    p, half = pattern.period_px, 0.5 * pattern.width_px
+    reach = int(math.ceil(half_width / p)) + 1
+    cols = x0 + np.arange(width, dtype=np.float64)
+    parts: dict[str, list[NDArray]] = {"sigma": [], "sigma_se": [], "tent": [], "weight": []}
+    n = fits.windows.n
+    for side in (0, 1):
+        e0 = (fits.windows.centre[0] if n else 0.0) + (side - 0.5) * 2 * half
+        nearest = np.rint((cols - e0) / p).astype(np.int64)
+        for q in range(-reach, reach + 1):
+            j = nearest + q
+            ok = (j >= 0) & (j < n)
+            jc = np.clip(j, 0, max(n - 1, 0))
+            e = e0 + jc * p
+            tent = np.where(ok, np.clip(1.0 - np.abs(cols - e) / half_width, 0.0, None), 0.0)
+            if n == 0 or not tent.any():
+                continue
+            conf = fits.confidence[:, jc, side]
+            parts["tent"].append(np.broadcast_to(tent, (rows, width)).astype(np.float32))
+            parts["weight"].append((tent * np.where(conf > 0, conf, 0.0)).astype(np.float32))
+            parts["sigma"].append(np.where(conf > 0, fits.sigma[:, jc, side], 0.0))
+            parts["sigma_se"].append(np.where(conf > 0, fits.sigma_se[:, jc, side], np.inf))
+    if not parts["tent"]:
+        empty = np.zeros((0, rows, width), np.float32)
+        return Contributions(empty, empty, empty, empty)
+    return Contributions(*(np.stack(parts[k]).astype(np.float32) for k in (
+        "sigma", "sigma_se", "tent", "weight")))
+
+
+ANCHOR_QUANTILES = (0.5, 0.25, 0.75)
+
+
+def fuse_contributions(c: Contributions, outlier: float) -> tuple[NDArray, NDArray]:
+    """The weighted overlapping-pixel average (§4.5), anchored where the edges agree most.
+
+    Per pixel, among the confidence-weighted median and quartiles of the edges' ``σ``, the
+    anchor ``m`` is the one with the most support ``Σ_j w_j exp(−½((m − σ_j)/se_j)²)`` (the
+    median on ties); the result is the weighted mean of the edges within ``outlier`` standard
+    errors of ``m``. On a smooth surface that is the seed's weighted average of all overlapping
+    estimates; across a depth step the edges of the two sides form two clusters, a quartile
+    lands in each, and the larger one is kept instead of a blend of both. Confidence: the kept
+    weight over the tents' sum. ``(blur, confidence)``, NaN and 0 where no edge is usable.
+    """
+    if c.sigma.shape[0] == 0:
+        shape = c.sigma.shape[1:]
+        return np.full(shape, np.nan, np.float32), np.zeros(shape, np.float32)
+    w = c.weight.astype(np.float64)
+    v = np.where(w > 0, c.sigma, np.inf).astype(np.float64)
+    se = np.where(w > 0, c.sigma_se, 1.0).astype(np.float64)
+    order = np.argsort(v, axis=0, kind="stable")
+    vs = np.take_along_axis(v, order, axis=0)
+    cw = np.cumsum(np.take_along_axis(w, order, axis=0), axis=0)
+    total = cw[-1]
+    anchor = np.full(total.shape, np.nan)
+    support = np.full(total.shape, -1.0)
+    finite = np.where(w > 0, v, 0.0)
+    for q in ANCHOR_QUANTILES:
+        k = np.minimum(np.argmax(cw >= q * total, axis=0), len(v) - 1)
+        m = np.take_along_axis(vs, k[None], axis=0)[0]
+        with np.errstate(invalid="ignore", over="ignore"):
+            d = np.sum(w * np.exp(-0.5 * ((np.where(np.isfinite(m), m, 0.0) - finite) / se) ** 2),
+                       axis=0)
+        better = d > support
+        anchor = np.where(better, m, anchor)
+        support = np.where(better, d, support)
+    keep = (w > 0) & (np.abs(finite - anchor) <= outlier * se)
+    kw = np.where(keep, w, 0.0)
+    kept = kw.sum(axis=0)
+    tents = c.tent.astype(np.float64).sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        blur = np.where(kept > 0, np.sum(kw * finite, axis=0) / kept, np.nan)
+        confidence = np.where(kept > 0, kept / tents, 0.0)
+    return blur.astype(np.float32), confidence.astype(np.float32)
 
 
 @dataclass(frozen=True)
 class BlurMap:
     """Fused projector blur ``blur`` (px, NaN where no confident fit reaches) and
-    ``confidence`` (the tent-weighted mean fit confidence), ``(H, W)`` float32."""
+    ``confidence`` (the tent-weighted mean edge confidence), ``(H, W)`` float32."""
 
     blur: NDArray[np.float32]
     confidence: NDArray[np.float32]
@@ -747,9 +859,7 @@ def blur_map(frames: ArrayLike, plan: FramePlan, pattern: StripePattern, params:
     if len(plan.centres0) != n:
         raise ValueError(f"{n} frames but a plan for {len(plan.centres0)}")
     flats = _orientation_flats(f, plan.centres0, plan.orientations, pattern, flat, dark)
-    num = np.zeros((height, width))
-    den = np.zeros((height, width))
-    tents = np.zeros((height, width))
+    parts = []
     for o in ORIENTATIONS:
         members = [k for k in range(n) if plan.orientations[k] == o]
         if not members:
@@ -760,16 +870,14 @@ def blur_map(frames: ArrayLike, plan: FramePlan, pattern: StripePattern, params:
         for k, image in zip(members, norm, strict=True):
             oriented = average_along(_oriented(image, o), params.along)
             fits = fit(oriented, plan.centres0[k], pattern, params, x0, plan.levels[k])
-            s_num, s_den, s_tent = splat_fits(fits, oriented.shape[1], hw, x0)
-            num += _oriented(s_num, o)
-            den += _oriented(s_den, o)
-            tents += _oriented(s_tent, o)
-    reached = np.ones((height, width), bool) if flat is None else np.isfinite(
-        normalise(f[:1], flat, dark, floor)[0])
-    with np.errstate(invalid="ignore", divide="ignore"):
-        blur = np.where((den > 0) & reached, num / den, np.nan)
-        confidence = np.where((den > 0) & reached, den / tents, 0.0)
-    return BlurMap(blur.astype(np.float32), confidence.astype(np.float32))
+            c = edge_contributions(fits, oriented.shape[1], hw, pattern, x0)
+            parts.append(c if o == "vertical" else c.transposed())
+    blur, confidence = fuse_contributions(Contributions.stack(parts), params.outlier)
+    if flat is not None:
+        reached = np.isfinite(normalise(f[:1], flat, dark, floor)[0])
+        blur = np.where(reached, blur, np.nan).astype(np.float32)
+        confidence = np.where(reached, confidence, 0.0).astype(np.float32)
+    return BlurMap(blur, confidence)
 
 
 def depth_from_blur(blur: ArrayLike, confidence: ArrayLike, curve: BlurDepthCurve,
