@@ -35,6 +35,11 @@ OPERATIONS: dict[str, dict[str, str]] = {
         "taichi": "kernels.mrf.taichi:solve",
         "opencl": "kernels.mrf.opencl:solve",
     },
+    "fit_stripes": {
+        "numpy": "kernels.structured_light.reference:fit_stripes",
+        "taichi": "kernels.structured_light.taichi:fit_stripes",
+        "opencl": "kernels.structured_light.opencl:fit_stripes",
+    },
 }
 
 # What ``auto`` resolves to, fastest first (measured by ``dfd bench``, benchmarks/RESULTS.md).

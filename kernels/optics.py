@@ -466,14 +466,22 @@ BlurDepthCurve = ThinLensBlurCurve | SplineBlurCurve
 
 
 def calibrate_blur_depth(depth_mm: ArrayLike, sigma_px: ArrayLike,
-                         working_range: tuple[float, float], model: str = "thin-lens",
+                         working_range: tuple[float, float], model: str = "spline",
                          weights: ArrayLike | None = None) -> BlurDepthCurve:
     """The blur → depth curve from calibration blurs of a flat target (seed 002 §4.6).
 
-    ``thin-lens`` (the default) fits :class:`ProjectorDefocus` and inverts it on the working
-    range's side of the focus; a range across the focus raises. ``spline`` interpolates the
-    samples that bracket the working range, which must be strictly monotone there. Either way
-    a blur that two depths of the range share is refused: there is no side-of-focus guess.
+    ``spline`` (the default) interpolates the samples that bracket the working range, which
+    must be strictly monotone there. ``thin-lens`` fits :class:`ProjectorDefocus` and inverts
+    it on the working range's side of the focus; a range across the focus raises. Either way a
+    blur that two depths of the range share is refused: there is no side-of-focus guess.
+
+    The spline is the default because the blur a fit measures is more than the projector's:
+    the camera's own defocus (which varies with depth unless the camera is sharp everywhere),
+    the PSF's true shape and the fit's own biases are in the calibration frames exactly as in
+    the scene, and the spline absorbs them all; the thin lens absorbs only a constant floor.
+    On rendered scenes the two agree with a sharp camera, and the spline is better with a
+    slightly defocused one (``benchmarks/STRUCTURED_LIGHT.md``). The thin lens remains the
+    choice for sparse calibrations that must be extended beyond their depths.
     """
     if model not in BLUR_DEPTH_MODELS:
         raise OpticsError("model", f"must be one of {BLUR_DEPTH_MODELS}, got {model!r}")

@@ -97,7 +97,7 @@ class FitParams:
     """
 
     window: float = 0.5
-    along: int = 3
+    along: int = 5
     max_iterations: int = 30
     tolerance: float = 1e-4
     sigma_min: float = 0.1
@@ -704,7 +704,8 @@ def edge_contributions(fits: StripeFits, width: int, half_width: float, pattern:
     """
     rows = fits.sigma.shape[0]
     p, half = pattern.period_px, 0.5 * pattern.width_px
-    reach = int(math.ceil(half_width / p)) + 1
+    # the edge nearest a column is within P/2 of it; the q-th next one is ≥ |q|P − P/2 away
+    reach = max(int(math.ceil(half_width / p - 0.5)), 0)
     cols = x0 + np.arange(width, dtype=np.float64)
     parts: dict[str, list[NDArray]] = {"sigma": [], "sigma_se": [], "tent": [], "weight": []}
     n = fits.windows.n
@@ -748,31 +749,32 @@ def fuse_contributions(c: Contributions, outlier: float) -> tuple[NDArray, NDArr
     if c.sigma.shape[0] == 0:
         shape = c.sigma.shape[1:]
         return np.full(shape, np.nan, np.float32), np.zeros(shape, np.float32)
-    w = c.weight.astype(np.float64)
-    v = np.where(w > 0, c.sigma, np.inf).astype(np.float64)
-    se = np.where(w > 0, c.sigma_se, 1.0).astype(np.float64)
-    order = np.argsort(v, axis=0, kind="stable")
+    w = c.weight
+    used = w > 0
+    v = np.where(used, c.sigma, np.float32(np.inf))
+    se = np.where(used, c.sigma_se, np.float32(1.0))
+    order = np.argsort(v, axis=0)
     vs = np.take_along_axis(v, order, axis=0)
     cw = np.cumsum(np.take_along_axis(w, order, axis=0), axis=0)
     total = cw[-1]
-    anchor = np.full(total.shape, np.nan)
+    anchor = np.full(total.shape, np.nan, np.float32)
     support = np.full(total.shape, -1.0)
-    finite = np.where(w > 0, v, 0.0)
+    finite = np.where(used, v, np.float32(0.0))
     for q in ANCHOR_QUANTILES:
         k = np.minimum(np.argmax(cw >= q * total, axis=0), len(v) - 1)
         m = np.take_along_axis(vs, k[None], axis=0)[0]
-        with np.errstate(invalid="ignore", over="ignore"):
-            d = np.sum(w * np.exp(-0.5 * ((np.where(np.isfinite(m), m, 0.0) - finite) / se) ** 2),
-                       axis=0)
+        m = np.where(np.isfinite(m), m, np.float32(0.0))
+        d = np.sum(w * np.exp(np.float32(-0.5) * ((m - finite) / se) ** 2), axis=0,
+                   dtype=np.float64)
         better = d > support
         anchor = np.where(better, m, anchor)
         support = np.where(better, d, support)
-    keep = (w > 0) & (np.abs(finite - anchor) <= outlier * se)
-    kw = np.where(keep, w, 0.0)
-    kept = kw.sum(axis=0)
-    tents = c.tent.astype(np.float64).sum(axis=0)
+    keep = used & (np.abs(finite - anchor) <= outlier * se)
+    kw = np.where(keep, w, np.float32(0.0))
+    kept = kw.sum(axis=0, dtype=np.float64)
+    tents = c.tent.sum(axis=0, dtype=np.float64)
     with np.errstate(invalid="ignore", divide="ignore"):
-        blur = np.where(kept > 0, np.sum(kw * finite, axis=0) / kept, np.nan)
+        blur = np.where(kept > 0, np.sum(kw * finite, axis=0, dtype=np.float64) / kept, np.nan)
         confidence = np.where(kept > 0, kept / tents, 0.0)
     return blur.astype(np.float32), confidence.astype(np.float32)
 
