@@ -610,6 +610,7 @@ def fit_profiles(values: NDArray, offsets: NDArray, pattern: StripePattern,
         with np.errstate(invalid="ignore"):
             se[:, side] = np.where(invertible & (var > 0), np.sqrt(cost / dof * np.abs(var)),
                                    np.inf)
+    se = np.where(se < 1e30, se, np.inf)  # beyond float32: no information
     with np.errstate(invalid="ignore"):
         residual = np.sqrt(cost / np.maximum(samples, 1))
     usable = (fitted & np.all(np.isfinite(theta), axis=1) & (theta[:, 1] > 2e-6))[:, None] & (
