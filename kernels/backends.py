@@ -35,6 +35,11 @@ OPERATIONS: dict[str, dict[str, str]] = {
         "taichi": "kernels.mrf.taichi:solve",
         "opencl": "kernels.mrf.opencl:solve",
     },
+    "defocus_map": {
+        "numpy": "kernels.defocus_map.reference:defocus_map",
+        "taichi": "kernels.defocus_map.taichi:defocus_map",
+        "opencl": "kernels.defocus_map.opencl:defocus_map",
+    },
 }
 
 # What ``auto`` resolves to, fastest first (measured by ``dfd bench``, benchmarks/RESULTS.md).

@@ -255,3 +255,133 @@ def object_pixel_size_mm(pixel_size_mm: float, magnification: float = 1.0) -> fl
     """
     return _positive("optics.pixel_size_mm", pixel_size_mm) / _positive(
         "optics.magnification", magnification)
+
+
+# σ = k·r (seed 001, Eq. 4). The project's ρ is k / pixel size with k = 1/√2: the CONTRACT §1
+# example has ρ = 147.3 px/mm at 0.0048 mm pixels (147.3 · 0.0048 = 0.7070).
+GAUSSIAN_SIGMA_PER_RADIUS = 1.0 / math.sqrt(2.0)
+FOCUS_SIDES = ("near", "far")
+
+
+def _agree(a: float, b: float, tolerance: float) -> bool:
+    return abs(a - b) <= tolerance * max(abs(a), abs(b))
+
+
+@dataclass(frozen=True)
+class FocusedLens:
+    """A thin lens focused at ``focus_distance_mm``: the blur of a single photograph.
+
+    With ``v = 1/(1/F − 1/D_f)`` the sensor distance, a point at ``D`` has blur-circle radius
+    ``r = r0·v·|1/D_f − 1/D|`` (OPTICS.md, Eq. 14 with ``v s = 1`` at ``D_f``), whose diameter
+    ``2r = F²|D − D_f| / (N·D·(D_f − F))`` is the seed's Eq. 2 (``r0 = F/(2N)``), and Gaussian
+    spread ``σ = ρ r = c·|1/D_f − 1/D|`` px with ``c = ρ r0 v`` (Eq. 4). ``σ`` alone cannot say
+    on which side of the focal plane a point lies (seed 001 §3.3): ``depth_from_sigma`` needs
+    ``focus_side``.
+    """
+
+    lens: ThinLens
+    focus_distance_mm: float
+
+    def __post_init__(self) -> None:
+        d_f = _positive("optics.focus_distance_mm", self.focus_distance_mm)
+        if d_f <= self.lens.focal_length_mm:
+            raise OpticsError("optics.focus_distance_mm",
+                              f"{d_f} mm is not beyond the focal length "
+                              f"{self.lens.focal_length_mm} mm; nothing real focuses there")
+
+    @classmethod
+    def from_optics(
+        cls,
+        focal_length_mm: float,
+        focus_distance_mm: float,
+        *,
+        f_number: float | None = None,
+        lens_radius_mm: float | None = None,
+        pixel_size_mm: float | None = None,
+        rho_px_per_mm: float | None = None,
+        image_distance_mm: float | None = None,
+        magnification: float | None = None,
+        tolerance: float = 0.01,
+    ) -> FocusedLens:
+        """Build from the optics a single-image manifest may hold (CONTRACT §4).
+
+        The aperture comes from ``f_number`` (``r0 = F/(2N)``) or ``lens_radius_mm``; the
+        pixel scale from ``pixel_size_mm`` (``ρ = k/p``, ``k = 1/√2``) or ``rho_px_per_mm``.
+        Values given twice must agree within ``tolerance`` (relative), and so must
+        ``image_distance_mm`` and ``magnification = v/D_f`` with the thin lens; otherwise the
+        optics contradict each other and an :class:`OpticsError` names the field.
+        """
+        focal = _positive("optics.focal_length_mm", focal_length_mm)
+        if f_number is None and lens_radius_mm is None:
+            raise OpticsError("optics.f_number", "give f_number or lens_radius_mm")
+        if pixel_size_mm is None and rho_px_per_mm is None:
+            raise OpticsError("optics.pixel_size_mm", "give pixel_size_mm or rho_px_per_mm")
+        radius = (focal / (2.0 * _positive("optics.f_number", f_number))
+                  if f_number is not None else _positive("optics.lens_radius_mm", lens_radius_mm))
+        if f_number is not None and lens_radius_mm is not None:
+            given = _positive("optics.lens_radius_mm", lens_radius_mm)
+            if not _agree(radius, given, tolerance):
+                raise OpticsError("optics.lens_radius_mm",
+                                  f"{given} mm contradicts f_number {f_number} "
+                                  f"(F/(2N) = {radius:.4g} mm)")
+        rho = (GAUSSIAN_SIGMA_PER_RADIUS / _positive("optics.pixel_size_mm", pixel_size_mm)
+               if pixel_size_mm is not None else _positive("optics.rho_px_per_mm", rho_px_per_mm))
+        if pixel_size_mm is not None and rho_px_per_mm is not None:
+            given = _positive("optics.rho_px_per_mm", rho_px_per_mm)
+            if not _agree(rho, given, tolerance):
+                raise OpticsError("optics.rho_px_per_mm",
+                                  f"{given} px/mm contradicts pixel_size_mm {pixel_size_mm} "
+                                  f"(1/(√2·p) = {rho:.4g} px/mm)")
+        out = cls(ThinLens(focal, radius, rho), focus_distance_mm)
+        v = out.image_distance_mm
+        if image_distance_mm is not None:
+            given = _positive("optics.image_distance_mm", image_distance_mm)
+            if not _agree(v, given, tolerance):
+                raise OpticsError("optics.image_distance_mm",
+                                  f"{given} mm contradicts focus_distance_mm "
+                                  f"{focus_distance_mm} (thin lens: v = {v:.4g} mm)")
+        if magnification is not None:
+            given = _positive("optics.magnification", magnification)
+            m = v / out.focus_distance_mm
+            if not _agree(m, given, tolerance):
+                raise OpticsError("optics.magnification",
+                                  f"{given} contradicts focus_distance_mm {focus_distance_mm} "
+                                  f"(thin lens: v/D_f = {m:.4g})")
+        return out
+
+    @property
+    def image_distance_mm(self) -> float:
+        """The sensor distance ``v`` that focuses ``D_f``."""
+        return float(self.lens.in_focus_image_distance(self.focus_distance_mm))
+
+    @property
+    def blur_coefficient(self) -> float:
+        """``c = ρ r0 v`` (px·mm): ``σ = c·|1/D_f − 1/D|``."""
+        return self.lens.blur_scale * self.image_distance_mm
+
+    @property
+    def sigma_at_infinity(self) -> float:
+        """The largest blur on the far side, ``c/D_f``: a point at infinity."""
+        return self.blur_coefficient / self.focus_distance_mm
+
+    def sigma(self, depth_mm: ArrayLike) -> NDArray[np.float64]:
+        """Blur ``σ = c·|1/D_f − 1/D|`` in px of points at ``depth_mm`` (Eq. 2-4)."""
+        d = np.asarray(depth_mm, dtype=np.float64)
+        return self.blur_coefficient * np.abs(1.0 / self.focus_distance_mm - 1.0 / d)
+
+    def depth_from_sigma(self, sigma_px: ArrayLike, focus_side: str) -> NDArray[np.float64]:
+        """Object distance of blur ``σ`` on one side of the focal plane (inverse of ``sigma``).
+
+        ``"far"``: ``D = 1/(1/D_f − σ/c)``, NaN from ``σ ≥ c/D_f`` (beyond infinity);
+        ``"near"``: ``D = 1/(1/D_f + σ/c)``, NaN where ``D`` would not exceed ``F``.
+        NaN also where ``σ`` is NaN or negative.
+        """
+        if focus_side not in FOCUS_SIDES:
+            raise OpticsError("focus_side", f'must be "near" or "far", got {focus_side!r}')
+        s = np.asarray(sigma_px, dtype=np.float64)
+        sign = -1.0 if focus_side == "far" else 1.0
+        with np.errstate(invalid="ignore", divide="ignore"):
+            inv = 1.0 / self.focus_distance_mm + sign * s / self.blur_coefficient
+            depth = 1.0 / inv
+        bad = ~(s >= 0) | ~(inv > 0) | ~(depth > self.lens.focal_length_mm)
+        return np.where(bad, np.nan, depth)
