@@ -1,0 +1,335 @@
+"""Single-image defocus maps (seed 001): accuracy against rendered truth, speed, tiling.
+
+``python -m benchmarks.defocus_map`` renders six 640×480 layered scenes
+(:mod:`kernels.render_single`; real scikit-image textures, shot and read noise; seeds and
+texture sets that were not used while choosing the defaults) and writes
+``benchmarks/DEFOCUS_MAP.md`` and ``benchmarks/results/defocus_map.json``:
+
+- **Accuracy** of the seed's method (segment-mean propagation) and of Zhuo & Sim's matting
+  propagation, side by side: σ RMS and MAE in px and as a share of the true σ range, over the
+  whole map and at the edge pixels; the RTF-style normalised MSE and MAE.
+- **Speed**: seconds and seconds per megapixel of the whole map on each backend, and the
+  matting baseline in the same process; the seed's 9 s against 35 s as a ratio.
+- **Tiling**: the map computed on 256² tiles with the method's halo against the whole image.
+
+Timings are wall-clock and CPU time on whatever machine runs it; the file records the machine
+and its load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kernels import get_backend
+from kernels.backends import BACKENDS, BackendUnavailable
+from kernels.defocus_map import reference as ref
+from kernels.defocus_map.metrics import blur_errors
+from kernels.optics import FocusedLens
+from kernels.render_single import LayeredScene, SingleRender, render_single
+from pipeline.scheduling.tiles import TileGrid
+from pipeline.simulate.scenes import load_texture
+
+HERE = Path(__file__).resolve().parent
+SHAPE = (480, 640)
+LENS = FocusedLens.from_optics(50.0, 1500.0, f_number=2.0, pixel_size_mm=0.0059)
+SEED_TABLE_1 = {"zhuo_seconds": 35.0, "ours_seconds": 9.0}
+
+
+@dataclass(frozen=True)
+class BenchScene:
+    name: str
+    textures: tuple[str, ...]
+    scene: LayeredScene
+    sharp: bool  # a sharp-edged textured scene: the issue's 10 % target applies
+
+
+SCENES = (
+    BenchScene("textured, focus near", ("rocket", "chelsea", "immunohistochemistry", "retina"),
+               LayeredScene(SHAPE, planes=4, focus_side="far", seed=101), True),
+    BenchScene("textured, focus far", ("coffee", "brick", "astronaut", "gravel"),
+               LayeredScene(SHAPE, planes=4, focus_side="near", seed=102), True),
+    BenchScene("slanted backdrop", ("grass", "camera", "moon", "chelsea"),
+               LayeredScene(SHAPE, planes=4, slanted_backdrop=True, seed=103), True),
+    BenchScene("soft edges (2 px)", ("retina", "rocket", "brick", "coffee"),
+               LayeredScene(SHAPE, planes=4, soft_edge_px=2.0, seed=104), False),
+    BenchScene("blurry texture in focus", ("astronaut", "gravel", "immunohistochemistry",
+                                           "grass"),
+               LayeredScene(SHAPE, planes=4, blurry_texture_px=2.0, seed=105), False),
+    BenchScene("strong noise", ("chelsea", "hubble_deep_field", "camera", "brick"),
+               LayeredScene(SHAPE, planes=4, full_well=2000.0, read_noise=0.01, seed=106),
+               False),
+)
+
+
+def render(scene: BenchScene) -> SingleRender:
+    textures = [load_texture(name, scene.scene.shape, False) for name in scene.textures]
+    return render_single(scene.scene, textures, LENS)
+
+
+def machine() -> dict[str, Any]:
+    return {"platform": platform.platform(), "python": platform.python_version(),
+            "cpus": os.cpu_count(), "load_average": list(os.getloadavg())}
+
+
+def timed(fn: Any, *args: Any, repeat: int = 1) -> tuple[Any, float, float]:
+    """``fn(*args)``, its best wall-clock and CPU seconds over ``repeat`` runs."""
+    best_wall = best_cpu = float("inf")
+    out = None
+    for _ in range(repeat):
+        w0, c0 = time.perf_counter(), time.process_time()
+        out = fn(*args)
+        best_wall = min(best_wall, time.perf_counter() - w0)
+        best_cpu = min(best_cpu, time.process_time() - c0)
+    return out, best_wall, best_cpu
+
+
+def ambiguity(render_: SingleRender, blur: np.ndarray, confidence: np.ndarray,
+              texture_blur: float) -> dict[str, float]:
+    """On the blurry-texture scene: the in-focus plane against the other planes."""
+    focus = render_.blur == 0
+    if texture_blur == 0 or not focus.any():
+        return {}
+    return {"in_focus_blur_mean": float(blur[focus].mean()),
+            "in_focus_confidence": float(confidence[focus].mean()),
+            "other_confidence": float(confidence[~focus].mean())}
+
+
+def confidence_ranking(err: np.ndarray, confidence: np.ndarray) -> dict[str, float]:
+    """RMS error on the more and the less confident half of the pixels."""
+    median = float(np.median(confidence))
+    hi, lo = confidence > median, confidence <= median
+    rms = lambda m: float(np.sqrt(np.mean(err[m] ** 2))) if m.any() else float("nan")  # noqa: E731
+    return {"rms_confident_half": rms(hi), "rms_other_half": rms(lo)}
+
+
+def accuracy(params: ref.DefocusMapParams, scenes: tuple[BenchScene, ...],
+             matting: bool) -> list[dict[str, Any]]:
+    rows = []
+    for bench in scenes:
+        r = render(bench)
+        ours, wall, cpu = timed(ref.defocus_map, r.image, params)
+        row: dict[str, Any] = {
+            "scene": bench.name, "sharp": bench.sharp, "textures": list(bench.textures),
+            "seed": bench.scene.seed, "sigma_range": [float(r.blur.min()),
+                                                      float(r.blur.max())],
+            "ours": {**blur_errors(ours.blur, r.blur, ours.blur_edges), "seconds": wall,
+                     "cpu_seconds": cpu,
+                     **confidence_ranking(ours.blur - r.blur, ours.confidence),
+                     **ambiguity(r, ours.blur, ours.confidence, bench.scene.blurry_texture_px)},
+        }
+        if matting:
+            base, wall, cpu = timed(ref.defocus_map, r.image,
+                                    replace(params, propagation="matting"))
+            row["matting"] = {**blur_errors(base.blur, r.blur, base.blur_edges),
+                              "seconds": wall, "cpu_seconds": cpu}
+        rows.append(row)
+        print(f"  {bench.name}: ours {row['ours']['rms']:.3f} px RMS "
+              f"({row['ours']['rms_of_range']:.1%} of range)"
+              + (f", matting {row['matting']['rms']:.3f} px" if matting else ""), flush=True)
+    return rows
+
+
+def speed(params: ref.DefocusMapParams, repeat: int) -> dict[str, Any]:
+    """Whole-map time on each backend (after one warm-up call), and the stages on NumPy."""
+    r = render(SCENES[0])
+    mpix = r.image.size / 1e6
+    out: dict[str, Any] = {"shape": list(r.image.shape), "backends": {}}
+    for name in BACKENDS:
+        try:
+            backend = get_backend(name)
+            backend.describe()
+            fn = backend.defocus_map
+            fn(r.image, params)  # warm-up: compiles kernels, starts the runtime
+        except (BackendUnavailable, ImportError) as e:
+            out["backends"][name] = {"unavailable": str(e)}
+            continue
+        _, wall, cpu = timed(fn, r.image, params, repeat=repeat)
+        out["backends"][name] = {"seconds": wall, "cpu_seconds": cpu,
+                                 "seconds_per_mpix": wall / mpix}
+    img = r.image
+    noise, gscale = ref.image_statistics(img, params)
+    fields, t_fields, _ = timed(ref.edge_fields, img, params, noise, repeat=repeat)
+    edges, t_canny, _ = timed(ref.canny_edges, fields, params, noise, gscale, repeat=repeat)
+    sigma, error, agree = ref.combine_scales(fields, edges, params)
+    weights = np.isfinite(sigma).astype(np.float64)
+    _, t_guided, _ = timed(ref.guided_filter, img, sigma, weights, params.guided_radius,
+                           params.guided_epsilon, repeat=repeat)
+    from kernels.defocus_map.propagation import propagate_by_matting, propagate_by_segments
+    from kernels.defocus_map.segmentation import l0_smooth, segment
+
+    segments, t_segment, _ = timed(segment, img, params.segment_sigma, params.segment_k,
+                                   params.segment_min_size, repeat=repeat)
+    _, t_mean, _ = timed(propagate_by_segments, sigma, weights, segments, repeat=repeat)
+    _, t_l0, _ = timed(l0_smooth, img, params.l0_lambda)
+    _, t_matting, _ = timed(propagate_by_matting, img, sigma, params.matting_lambda,
+                            params.matting_epsilon)
+    out["numpy_stages"] = {"edge_fields": t_fields, "canny": t_canny, "guided_filter": t_guided,
+                           "segmentation": t_segment, "segment_mean": t_mean,
+                           "l0_smoothing (option)": t_l0, "matting_solve": t_matting}
+    ours = out["backends"]["numpy"]["seconds"]
+    _, matting_total, matting_cpu = timed(ref.defocus_map, img,
+                                          replace(params, propagation="matting"))
+    out["seed_ratio"] = {"ours_seconds": ours, "matting_seconds": matting_total,
+                         "matting_cpu_seconds": matting_cpu,
+                         "ratio": matting_total / ours,
+                         "seed_ratio": SEED_TABLE_1["zhuo_seconds"]
+                         / SEED_TABLE_1["ours_seconds"]}
+    return out
+
+
+def tiled_map(img: np.ndarray, params: ref.DefocusMapParams, tile: int,
+              halo: int) -> np.ndarray:
+    """The map computed tile by tile on blocks with ``halo`` (image statistics shared)."""
+    noise, gscale = ref.image_statistics(img, params)
+    out = np.zeros(img.shape, np.float32)
+    grid = TileGrid(img.shape[0], img.shape[1], tile, halo)
+    for t in grid:
+        block = ref.defocus_map(img[t.block], params, noise, gscale)
+        out[t.region] = block.blur[t.inner]
+    return out
+
+
+def tiling(params: ref.DefocusMapParams, contexts: tuple[int, ...]) -> list[dict[str, Any]]:
+    r = render(SCENES[1])
+    img = r.image
+    noise, gscale = ref.image_statistics(img, params)
+    whole = ref.defocus_map(img, params, noise, gscale).blur
+    rows = []
+    for context in contexts:
+        p = replace(params, segment_context=context)
+        tiled = tiled_map(img, p, 256, ref.halo(p))
+        diff = np.abs(tiled - whole)
+        rows.append({"segment_context": context, "halo": ref.halo(p),
+                     "rms_difference": float(np.sqrt(np.mean(diff**2))),
+                     "share_over_0.1px": float(np.mean(diff > 0.1)),
+                     "tiled_rms_vs_truth": blur_errors(tiled, r.blur)["rms"],
+                     "whole_rms_vs_truth": blur_errors(whole, r.blur)["rms"]})
+    return rows
+
+
+def markdown(results: dict[str, Any]) -> str:
+    m = results["machine"]
+    lines = [
+        "# Single-image defocus maps (seed 001)",
+        "",
+        "`python -m benchmarks.defocus_map`. Six rendered 640×480 photographs of layered "
+        "scenes (`kernels/render_single.py`: four planes, real scikit-image textures, shot "
+        "noise at 20 000 e⁻ and read noise 0.002 unless said, σ from 0 to 4 px through a "
+        "50 mm f/2 lens focused at 1.5 m). Seeds and texture sets differ from those the "
+        "defaults were chosen on. "
+        f"Machine: {m['platform']}, {m['cpus']} CPUs, load average {m['load_average'][0]:.1f} "
+        "at the end (shared with other work: timings are noisy; ratios within one run hold "
+        "better).",
+        "",
+        "## Accuracy: σ error in px (and as a share of the true σ range)",
+        "",
+        "| scene | method | RMS | MAE | RMS at edges | MAE at edges | norm. MSE | norm. MAE "
+        "| s |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for row in results["accuracy"]:
+        for method in ("ours", "matting"):
+            if method not in row:
+                continue
+            e = row[method]
+            label = "seed 001 (segment mean)" if method == "ours" else "Zhuo & Sim (matting)"
+            lines.append(
+                f"| {row['scene']}{' †' if row['sharp'] else ''} | {label} "
+                f"| {e['rms']:.3f} ({e['rms_of_range']:.1%}) | {e['mae']:.3f} "
+                f"({e['mae_of_range']:.1%}) | {e['edges_rms']:.3f} "
+                f"({e['edges_rms_of_range']:.1%}) | {e['edges_mae']:.3f} "
+                f"| {e['normalized_mse']:.4f} | {e['normalized_mae']:.4f} | {e['seconds']:.2f} |")
+    sharp = [r["ours"]["rms_of_range"] for r in results["accuracy"] if r["sharp"]]
+    lines += [
+        "",
+        "† sharp-edged textured scene: the issue aims at σ RMS ≤ 10 % of the range over the "
+        f"whole map there; these reach {min(sharp):.1%} to {max(sharp):.1%}.",
+        "'At edges' compares `blur_edges` (the cleaned sparse map) with the truth at its "
+        "pixels; the normalised MSE/MAE clip both maps at the truth's largest σ and divide "
+        "by it (as RTF results are reported).",
+        "",
+        "Confidence against error (ours): RMS on the more confident half of the pixels, and "
+        "on the rest.",
+        "",
+        "| scene | RMS, confident half | RMS, other half |",
+        "| --- | --- | --- |",
+    ]
+    for row in results["accuracy"]:
+        e = row["ours"]
+        lines.append(f"| {row['scene']} | {e['rms_confident_half']:.3f} "
+                     f"| {e['rms_other_half']:.3f} |")
+    amb = next((r for r in results["accuracy"] if "in_focus_confidence" in r["ours"]), None)
+    if amb:
+        e = amb["ours"]
+        lines += ["", f"Blurry texture at the focal plane (true σ = 0, texture blurred by "
+                      f"2 px): the map reads {e['in_focus_blur_mean']:.2f} px there, with mean "
+                      f"confidence {e['in_focus_confidence']:.2f} against "
+                      f"{e['other_confidence']:.2f} on the other planes."]
+    s = results["speed"]
+    lines += ["", f"## Speed ({s['shape'][1]}×{s['shape'][0]}, whole map, best of "
+                  f"{results['repeat']})", "",
+              "| backend | s | s per Mpixel | CPU s |", "| --- | --- | --- | --- |"]
+    for name, b in s["backends"].items():
+        if "unavailable" in b:
+            lines.append(f"| {name} | unavailable: {b['unavailable']} | | |")
+        else:
+            lines.append(f"| {name} | {b['seconds']:.3f} | {b['seconds_per_mpix']:.3f} "
+                         f"| {b['cpu_seconds']:.3f} |")
+    lines += ["", "Stages on NumPy (s): " + ", ".join(f"{k} {v:.3f}"
+                                                       for k, v in s["numpy_stages"].items())
+              + ".", ""]
+    sr = s["seed_ratio"]
+    lines += [f"Seed 001 Table 1: Zhuo & Sim 35 s against 9 s for the seed's method, a ratio of "
+              f"{sr['seed_ratio']:.1f}. Here, in the same process: matting propagation "
+              f"{sr['matting_seconds']:.2f} s against {sr['ours_seconds']:.2f} s, a ratio of "
+              f"{sr['ratio']:.1f} (the matting solve is SuperLU on the 25-point Laplacian).",
+              "", "## Tiling (256² tiles, scene 'textured, focus far')", "",
+              "| segment context px | halo px | RMS tiled − whole | share > 0.1 px "
+              "| RMS vs truth, tiled | whole |",
+              "| --- | --- | --- | --- | --- | --- |"]
+    for t in results["tiling"]:
+        lines.append(f"| {t['segment_context']} | {t['halo']} | {t['rms_difference']:.3f} "
+                     f"| {t['share_over_0.1px']:.1%} | {t['tiled_rms_vs_truth']:.3f} "
+                     f"| {t['whole_rms_vs_truth']:.3f} |")
+    lines += ["", "The per-pixel stages are exact on a tile with `pixel_reach` of halo (tested). "
+                  "Canny's hysteresis, the segments and their means are not local: a tile "
+                  "sees only the segments inside its block, so its map differs from the whole "
+                  "image's where segments are cut.", "",
+              "Defaults: `" + json.dumps(results["params"]) + "`", ""]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true",
+                        help="two scenes, no matting accuracy, one timing run")
+    parser.add_argument("--out", type=Path, default=HERE / "DEFOCUS_MAP.md")
+    args = parser.parse_args()
+    params = ref.DefocusMapParams()
+    scenes = SCENES[:2] if args.quick else SCENES
+    repeat = 1 if args.quick else 3
+    print("accuracy", flush=True)
+    acc = accuracy(params, scenes, matting=not args.quick)
+    print("speed", flush=True)
+    spd = speed(params, repeat)
+    print("tiling", flush=True)
+    til = tiling(params, (0, 32) if args.quick else (0, 32, 96))
+    results = {"machine": machine(), "repeat": repeat, "params": asdict(params),
+               "accuracy": acc, "speed": spd, "tiling": til}
+    (HERE / "results").mkdir(exist_ok=True)
+    (HERE / "results" / "defocus_map.json").write_text(json.dumps(results, indent=1))
+    args.out.write_text(markdown(results))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
