@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -29,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from kernels import get_backend
-from kernels.backends import BACKENDS, BackendUnavailable
+from benchmarks.common import machine_info, machine_line
+from kernels.backends import BACKENDS, BackendSpec, BackendUnavailable, get_backend
 from kernels.defocus_map import reference as ref
 from kernels.defocus_map.metrics import blur_errors
 from kernels.optics import FocusedLens
@@ -73,11 +71,6 @@ SCENES = (
 def render(scene: BenchScene) -> SingleRender:
     textures = [load_texture(name, scene.scene.shape, False) for name in scene.textures]
     return render_single(scene.scene, textures, LENS)
-
-
-def machine() -> dict[str, Any]:
-    return {"platform": platform.platform(), "python": platform.python_version(),
-            "cpus": os.cpu_count(), "load_average": list(os.getloadavg())}
 
 
 def timed(fn: Any, *args: Any, repeat: int = 1) -> tuple[Any, float, float]:
@@ -145,7 +138,7 @@ def speed(params: ref.DefocusMapParams, repeat: int) -> dict[str, Any]:
     out: dict[str, Any] = {"shape": list(r.image.shape), "backends": {}}
     for name in BACKENDS:
         try:
-            backend = get_backend(name)
+            backend = get_backend(BackendSpec(name))
             backend.describe()
             fn = backend.defocus_map
             fn(r.image, params)  # warm-up: compiles kernels, starts the runtime
@@ -217,7 +210,6 @@ def tiling(params: ref.DefocusMapParams, contexts: tuple[int, ...]) -> list[dict
 
 
 def markdown(results: dict[str, Any]) -> str:
-    m = results["machine"]
     lines = [
         "# Single-image defocus maps (seed 001)",
         "",
@@ -226,9 +218,8 @@ def markdown(results: dict[str, Any]) -> str:
         "noise at 20 000 e⁻ and read noise 0.002 unless said, σ from 0 to 4 px through a "
         "50 mm f/2 lens focused at 1.5 m). Seeds and texture sets differ from those the "
         "defaults were chosen on. "
-        f"Machine: {m['platform']}, {m['cpus']} CPUs, load average {m['load_average'][0]:.1f} "
-        "at the end (shared with other work: timings are noisy; ratios within one run hold "
-        "better).",
+        f"Machine: {machine_line(results['machine'])} (at the end; shared with other work, "
+        "so timings are noisy and ratios within one run hold better).",
         "",
         "## Accuracy: σ error in px (and as a share of the true σ range)",
         "",
@@ -323,7 +314,7 @@ def main() -> None:
     spd = speed(params, repeat)
     print("tiling", flush=True)
     til = tiling(params, (0, 32) if args.quick else (0, 32, 96))
-    results = {"machine": machine(), "repeat": repeat, "params": asdict(params),
+    results = {"machine": machine_info(), "repeat": repeat, "params": asdict(params),
                "accuracy": acc, "speed": spd, "tiling": til}
     (HERE / "results").mkdir(exist_ok=True)
     (HERE / "results" / "defocus_map.json").write_text(json.dumps(results, indent=1))

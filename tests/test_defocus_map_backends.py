@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from kernels.backends import BACKENDS, get_backend
+from kernels.backends import BACKENDS, BackendSpec, get_backend
 from kernels.defocus_map import reference as ref
 from kernels.runtime import BackendUnavailable
 
@@ -39,7 +39,7 @@ SIZES = [(97, 131), (23, 19), (5, 203)]
 def stages(request):
     """The per-pixel stages of each fast backend that starts here; a skip with the reason."""
     try:
-        get_backend(request.param).describe()
+        get_backend(BackendSpec(request.param)).describe()
         if request.param == "opencl":
             from kernels.defocus_map.opencl import OpenCLStages
 
@@ -205,7 +205,7 @@ def test_the_whole_map_matches_the_reference(stages):
     at under 0.5 % of the edge pixels, and the dense map by under 0.01 px on average."""
     img, params, noise = random_case(6, (97, 131))
     name = "opencl" if type(stages).__name__.startswith("OpenCL") else "taichi"
-    fast = get_backend(name).defocus_map
+    fast = get_backend(BackendSpec(name)).defocus_map
     want = ref.defocus_map(img, params, noise, None)
     got = fast(img, params, noise, None)
     flipped = int((got.edges != want.edges).sum())
@@ -217,7 +217,7 @@ def test_the_whole_map_matches_the_reference(stages):
 
 def test_a_missing_gpu_is_an_error_not_a_fallback():
     try:
-        get_backend("opencl").describe()
+        get_backend(BackendSpec("opencl")).describe()
     except (BackendUnavailable, ImportError) as e:
         pytest.skip(f"opencl cannot start here: {e}")
     import pyopencl as cl
@@ -225,4 +225,5 @@ def test_a_missing_gpu_is_an_error_not_a_fallback():
     if any(d.type & cl.device_type.GPU for p in cl.get_platforms() for d in p.get_devices()):
         pytest.skip("this machine has an OpenCL GPU")
     with pytest.raises(BackendUnavailable):
-        get_backend("opencl", device="gpu").defocus_map(np.zeros((8, 8), np.float32))
+        get_backend(BackendSpec("opencl", device="gpu")).defocus_map(
+            np.zeros((8, 8), np.float32))
