@@ -115,8 +115,12 @@ def test_fewer_than_two_frames(capsys, dump_copy, tmp_path):
     _ingest_fails(capsys, dump_copy, tmp_path, "frames", "at least two")
 
 
-def test_single_image_without_manifest(capsys, tmp_path):
+def test_one_frame_of_a_stage_sweep(capsys, tmp_path):
+    """One image with a stage manifest is a stack too short (a lone image without a manifest
+    is a single photograph, CONTRACT §4: tests/test_single_image_pipeline.py)."""
     write_frames(tmp_path / "d", [np.zeros((8, 8), np.uint8)])
+    write_manifest(tmp_path / "d", {"sweep": "stage",
+                                    "frames": [{"file": "img_0.tif", "stage_z": 0.0}]})
     _ingest_fails(capsys, tmp_path / "d", tmp_path, "at least two")
 
 

@@ -12,7 +12,10 @@ from pipeline.cli.options import cli_config, config_options
 @click.command()
 @click.argument("store", type=click.Path(path_type=Path))
 @click.option("--method", default=None,
-              help="geometric | dff | mrf (default: geometric if calibrated, else dff).")
+              help="geometric | dff | mrf | defocus-map (default: geometric if calibrated, "
+                   "dff if not, defocus-map for a single image).")
+@click.option("--frame", default=None,
+              help="defocus-map on a stack: a frame index, or all.")
 @click.option("--k", "k", type=int, default=None, help="K-pair step (default round(0.35 N)).")
 @click.option("--backend", default=None, help="numpy | taichi | opencl (or DFD_BACKEND).")
 @click.option("--depth-range", nargs=2, type=float, default=None,
@@ -38,7 +41,8 @@ from pipeline.cli.options import cli_config, config_options
               help="MRF: sweeps per pyramid level (ICM at most; SA annealing).")
 @config_options("geometric.window_radius=4")
 @click.option("-q", "--quiet", is_flag=True)
-def depth(store: Path, method: str | None, k: int | None, backend: str | None,
+def depth(store: Path, method: str | None, frame: str | None, k: int | None,
+          backend: str | None,
           config_file: str | None, depth_range: tuple[float, float] | None,
           blur_slope: float | None, threads: int | None, device: str | None,
           scheduler: str | None, workers: int | None, local_cluster: int | None,
@@ -51,6 +55,8 @@ def depth(store: Path, method: str | None, k: int | None, backend: str | None,
 
     config = cli_config(config_file, settings, [
         ("depth", "method", "--method", method), ("depth", "k", "--k", k),
+        ("defocus_map", "frame", "--frame",
+         int(frame) if frame is not None and frame.isdigit() else frame),
         ("depth", "backend", "--backend", backend),
         ("depth", "depth_range", "--depth-range", depth_range),
         ("depth", "blur_slope", "--blur-slope", blur_slope),

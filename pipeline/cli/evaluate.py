@@ -1,4 +1,9 @@
-"""``dfd eval STORE --gt FILE``: RMS (Eq. 39), MAE and valid fraction as JSON."""
+"""``dfd eval STORE --gt FILE``: RMS (Eq. 39), MAE and valid fraction as JSON.
+
+``--array blur`` (single images, CONTRACT §4) adds the blur-map errors of
+:func:`kernels.defocus_map.metrics.blur_errors`: at the edges of ``blur_edges``, as shares of
+the true σ range, and normalised as for the RTF data set.
+"""
 
 from __future__ import annotations
 
@@ -28,6 +33,13 @@ def evaluate(store: Path, gt: Path, name: str, plot: Path | None) -> None:
     truth = load_ground_truth(gt, estimate.shape, arr.attrs.get("dfd", {}).get("crop"))
     metrics = depth_metrics(estimate, truth)
     metrics["unit"] = dfd_attrs(group).get("depth_unit")
+    if name.split("/")[-1] == "blur":
+        from kernels.defocus_map.metrics import blur_errors
+
+        sparse_name = name[: -len("blur")] + "blur_edges"
+        sparse = np.asarray(group[sparse_name][...]) if sparse_name in group else None
+        metrics.update(blur_errors(estimate, truth, sparse))
+        metrics["unit"] = "px"
     if plot is not None:
         plot_column_profile(estimate, truth, metrics["unit"], plot)
     click.echo(json.dumps(metrics))

@@ -18,6 +18,7 @@ from typing import Any, ClassVar
 
 from kernels.aif import AifParams
 from kernels.backends import BACKENDS, BackendSpec
+from kernels.defocus_map.reference import DefocusMapParams
 from kernels.focus import FocusParams
 from kernels.geometric.reference import GeometricParams
 from kernels.mrf.reference import MRFParams
@@ -365,6 +366,58 @@ class AifConfig:
 
 
 @dataclass(frozen=True)
+class DefocusMapConfig:
+    """``[defocus_map]``: the single-image defocus map (seed 001; :mod:`kernels.defocus_map`).
+
+    ``frame``: which frame of a stack (an index, or ``"all"``); a single-image store needs
+    none. ``whole_image_pixels``: up to this size the map is computed on the whole image as
+    one tile (segments and propagation are whole-image operations); beyond, on the store's
+    tiles with the method's halo (``segment_context`` widens it).
+    """
+
+    frame: int | str | None = None
+    whole_image_pixels: int = 1 << 22
+    reblur_sigmas: tuple[float, ...] = DefocusMapParams.reblur_sigmas
+    gradient_sigma: float = DefocusMapParams.gradient_sigma
+    edge_model: str = DefocusMapParams.edge_model
+    line_threshold: float = DefocusMapParams.line_threshold
+    truncate: float = DefocusMapParams.truncate
+    canny_high: float = DefocusMapParams.canny_high
+    canny_low_ratio: float = DefocusMapParams.canny_low_ratio
+    noise_threshold: float = DefocusMapParams.noise_threshold
+    max_blur: float = DefocusMapParams.max_blur
+    consistency: float = DefocusMapParams.consistency
+    cleanup: str = DefocusMapParams.cleanup
+    guided_radius: int = DefocusMapParams.guided_radius
+    guided_epsilon: float = DefocusMapParams.guided_epsilon
+    presmooth: str = DefocusMapParams.presmooth
+    l0_lambda: float = DefocusMapParams.l0_lambda
+    segment_sigma: float = DefocusMapParams.segment_sigma
+    segment_k: float = DefocusMapParams.segment_k
+    segment_min_size: int = DefocusMapParams.segment_min_size
+    propagation: str = DefocusMapParams.propagation
+    matting_lambda: float = DefocusMapParams.matting_lambda
+    matting_epsilon: float = DefocusMapParams.matting_epsilon
+    precision_px: float = DefocusMapParams.precision_px
+    ambiguity_blur: float = DefocusMapParams.ambiguity_blur
+    support_edges: float = DefocusMapParams.support_edges
+    agreement_px: float = DefocusMapParams.agreement_px
+    noise_floor: float = DefocusMapParams.noise_floor
+    segment_context: int = DefocusMapParams.segment_context
+
+    def __post_init__(self) -> None:
+        self.params()
+        _check(self.frame is None or self.frame == "all"
+               or (isinstance(self.frame, int) and self.frame >= 0),
+               "frame", f'must be a frame index >= 0 or "all", got {self.frame!r}')
+        _check(self.whole_image_pixels >= 0, "whole_image_pixels",
+               "must be >= 0 (0: always tile)")
+
+    def params(self) -> DefocusMapParams:
+        return _build(DefocusMapParams, self)
+
+
+@dataclass(frozen=True)
 class PipelineConfig:
     """Every section of the pipeline configuration (``configs/pipeline/default.toml``)."""
 
@@ -378,3 +431,4 @@ class PipelineConfig:
     register: RegisterConfig = field(default_factory=RegisterConfig)
     dff: DffConfig = field(default_factory=DffConfig)
     aif: AifConfig = field(default_factory=AifConfig)
+    defocus_map: DefocusMapConfig = field(default_factory=DefocusMapConfig)

@@ -2,13 +2,14 @@
 
 With ``--method auto`` (the default) the store's manifest picks one
 (:meth:`pipeline.store.manifest.Manifest.default_method`): ``geometric`` for calibrated sweeps,
-``dff`` for uncalibrated ones.
+``dff`` for uncalibrated ones, ``defocus-map`` for single images.
 """
 
 from __future__ import annotations
 
 from pipeline.errors import InputError
 from pipeline.methods.base import DepthMethod, MethodPlan
+from pipeline.methods.defocus_map import DefocusMapMethod
 from pipeline.methods.dff import DffMethod
 from pipeline.methods.geometric import GeometricMethod
 from pipeline.methods.mrf import MRFMethod
@@ -17,6 +18,7 @@ METHODS: dict[str, type[DepthMethod]] = {
     GeometricMethod.name: GeometricMethod,
     DffMethod.name: DffMethod,
     MRFMethod.name: MRFMethod,
+    DefocusMapMethod.name: DefocusMapMethod,
 }
 
 

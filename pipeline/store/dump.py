@@ -202,6 +202,8 @@ def open_dump(path: str | Path) -> Acquisition:
     if path.is_file():
         if path.suffix.lower() not in (".tif", ".tiff"):
             raise InputError(str(path), "a dump is a folder or one multi-page TIFF")
+        if _tiff_pages(path) == 1:
+            return _finish(Acquisition(path, _single_manifest(path), [path]))
         return _finish(Acquisition(path, *_multipage(path)))
     manifest_path = path / MANIFEST
     if manifest_path.exists():
@@ -216,14 +218,35 @@ def open_dump(path: str | Path) -> Acquisition:
     files, skipped = _image_files(path)
     if not files:
         raise InputError(str(path), f"empty dump: no {MANIFEST} and no image files")
-    if len(files) == 1 and files[0].suffix.lower() in (".tif", ".tiff"):
-        return _finish(Acquisition(path, *_multipage(files[0])))
+    if len(files) == 1:
+        # one image: a single photograph (CONTRACT §4), unless it is a multi-page TIFF stack
+        if files[0].suffix.lower() in (".tif", ".tiff") and _tiff_pages(files[0]) > 1:
+            return _finish(Acquisition(path, *_multipage(files[0])))
+        return _finish(Acquisition(path, _single_manifest(files[0]), files, skipped=skipped))
     manifest = parse_manifest(
         {"sweep": "stage", "z_unit": "frame",
          "frames": [{"file": f.name, "stage_z": float(k)} for k, f in enumerate(files)]},
         str(path),
     )
     return _finish(Acquisition(path, manifest, files, skipped=skipped))
+
+
+def _tiff_pages(path: Path) -> int:
+    """Planes along the stack axis of a TIFF's first series (1 for a plain image)."""
+    try:
+        with tifffile.TiffFile(path) as tif:
+            series = tif.series[0]
+            shape, axes = series.shape, series.axes
+    except Exception as e:
+        raise InputError(str(path), f"unreadable or truncated TIFF ({e})") from None
+    is_color = axes.endswith("S") and shape[-1] in (3, 4)
+    planes = shape[:-3] if is_color else shape[:-2]
+    return int(np.prod(planes)) if planes else 1
+
+
+def _single_manifest(image: Path) -> Manifest:
+    """The manifest of a folder (or a TIFF) holding one photograph."""
+    return parse_manifest({"sweep": "single", "frames": [{"file": image.name}]}, str(image))
 
 
 def _multipage(path: Path) -> tuple[Manifest, list[Path], Path]:

@@ -21,7 +21,14 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from kernels.optics import ImageDistanceSweep, StageSweep, Sweep, ThinLens
+from kernels.optics import (
+    FOCUS_SIDES,
+    FocusedLens,
+    ImageDistanceSweep,
+    StageSweep,
+    Sweep,
+    ThinLens,
+)
 from pipeline.errors import InputError, optics_errors
 
 FORMAT = "dfd-acquisition/1"
@@ -338,15 +345,98 @@ class StageManifest(FocusSweep):
         return cls(files, optics, m, positions, m["z_unit"], z_range, slope)
 
 
+@dataclass(frozen=True)
+class SingleManifest(Manifest):
+    """One photograph (CONTRACT §4, seed 001): ``"sweep": "single"`` and exactly one frame.
+
+    ``optics`` may hold ``focal_length_mm``, ``f_number`` or ``lens_radius_mm``,
+    ``pixel_size_mm`` or ``rho_px_per_mm``, ``focus_distance_mm`` (and, to be checked against
+    them, ``image_distance_mm`` and ``magnification``); given in full they make a
+    :class:`kernels.optics.FocusedLens`, and values that contradict each other are an error.
+    With the lens and ``focus_side`` (``"near"`` or ``"far"``) depth is the object distance
+    in mm; otherwise it is the blur itself, in ``blur_px``.
+    """
+
+    lens: FocusedLens | None = None
+    focus_side: str | None = None
+
+    sweep_kind: ClassVar[str] = "single"
+    min_frames: ClassVar[int] = 1
+    LENS_FIELDS: ClassVar[tuple[str, ...]] = (
+        "focal_length_mm", "f_number", "lens_radius_mm", "pixel_size_mm", "rho_px_per_mm",
+        "focus_distance_mm", "image_distance_mm", "magnification")
+
+    @property
+    def depth_unit(self) -> str:
+        return "mm" if self.metric else "blur_px"
+
+    @property
+    def metric(self) -> bool:
+        """Whether blur turns into an object distance (the lens and the side are known)."""
+        return self.lens is not None and self.focus_side is not None
+
+    def z_scale(self) -> tuple[float, str]:
+        return 1.0, "frame"
+
+    def default_method(self, blur_slope: float | None = None) -> str:
+        return "defocus-map"
+
+    @classmethod
+    def parse(cls, m: dict[str, Any], files: tuple[str, ...], where: str) -> Manifest:
+        if len(files) != 1:
+            raise InputError(f"{where}: frames", 'a single-image dump ("sweep": "single") '
+                                                 f"holds exactly one frame, got {len(files)}")
+        side = m.get("focus_side")
+        if side is not None and side not in FOCUS_SIDES:
+            raise InputError(f"{where}: focus_side",
+                             f'must be "near" or "far" (or absent: unknown), got {side!r}')
+        optics, lens = None, None
+        if "optics" in m:
+            raw = m["optics"]
+            if not isinstance(raw, dict):
+                raise InputError(f"{where}: optics", "must be an object")
+            given = {k: number(raw[k], f"{where}: optics.{k}", positive=True)
+                     for k in cls.LENS_FIELDS if k in raw}
+            raw.update(given)
+            optics = Optics.parse(raw, where)
+            lens = cls._lens(given, where, side)
+        return cls(files, optics, m, lens, side)
+
+    @staticmethod
+    def _lens(given: dict[str, float], where: str, side: str | None) -> FocusedLens | None:
+        """The lens, when the optics say enough; an error when they contradict each other,
+        or when ``focus_side`` asks for metric depth and a value is missing."""
+        needs = [("focal_length_mm",), ("focus_distance_mm",), ("f_number", "lens_radius_mm"),
+                 ("pixel_size_mm", "rho_px_per_mm")]
+        missing = [" or ".join(n) for n in needs if not any(k in given for k in n)]
+        if missing:
+            if side is not None and len(missing) < len(needs):
+                raise InputError(f"{where}: optics.{missing[0].split(' or ')[0]}",
+                                 f"missing: metric depth (focus_side {side!r}) needs "
+                                 f"{', '.join(missing)}")
+            return None
+        with optics_errors():
+            return FocusedLens.from_optics(
+                given["focal_length_mm"], given["focus_distance_mm"],
+                **{k: given.get(k) for k in ("f_number", "lens_radius_mm", "pixel_size_mm",
+                                             "rho_px_per_mm", "image_distance_mm",
+                                             "magnification")})
+
+
 KINDS: dict[str, type[Manifest]] = {
     ImageDistanceManifest.sweep_kind: ImageDistanceManifest,
     StageManifest.sweep_kind: StageManifest,
+    SingleManifest.sweep_kind: SingleManifest,
 }
 
 
 def _infer_kind(frames: list[Any]) -> str:
     first = frames[0] if frames and isinstance(frames[0], dict) else {}
-    return "image_distance" if "image_distance_mm" in first else "stage"
+    if "image_distance_mm" in first:
+        return "image_distance"
+    if len(frames) == 1 and "stage_z" not in first:
+        return "single"
+    return "stage"
 
 
 def parse_manifest(manifest: Any, where: str = "acquisition.json") -> Manifest:
