@@ -51,12 +51,23 @@ class BenchScene:
 
 
 SCENES = (
-    BenchScene("textured, focus near", ("rocket", "chelsea", "immunohistochemistry", "retina"),
-               LayeredScene(SHAPE, planes=4, focus_side="far", seed=101), True),
-    BenchScene("textured, focus far", ("coffee", "brick", "astronaut", "gravel"),
-               LayeredScene(SHAPE, planes=4, focus_side="near", seed=102), True),
-    BenchScene("slanted backdrop", ("grass", "camera", "moon", "chelsea"),
-               LayeredScene(SHAPE, planes=4, slanted_backdrop=True, seed=103), True),
+    # textures without depth of field of their own: the issue's sharp-edged textured scenes
+    BenchScene("sharp textures, focus near", ("gravel", "immunohistochemistry", "brick",
+                                              "grass"),
+               LayeredScene(SHAPE, planes=4, focus_side="far", seed=201), True),
+    BenchScene("sharp textures, focus far", ("grass", "brick", "hubble_deep_field", "gravel"),
+               LayeredScene(SHAPE, planes=4, focus_side="near", seed=202), True),
+    BenchScene("sharp textures, slanted backdrop", ("brick", "grass", "gravel",
+                                                    "immunohistochemistry"),
+               LayeredScene(SHAPE, planes=4, slanted_backdrop=True, seed=203), True),
+    # photographs as textures: they carry their own depth of field (blur the truth calls 0)
+    BenchScene("photographs, focus near", ("rocket", "chelsea", "immunohistochemistry",
+                                           "retina"),
+               LayeredScene(SHAPE, planes=4, focus_side="far", seed=101), False),
+    BenchScene("photographs, focus far", ("coffee", "brick", "astronaut", "gravel"),
+               LayeredScene(SHAPE, planes=4, focus_side="near", seed=102), False),
+    BenchScene("photographs, slanted backdrop", ("grass", "camera", "moon", "chelsea"),
+               LayeredScene(SHAPE, planes=4, slanted_backdrop=True, seed=103), False),
     BenchScene("soft edges (2 px)", ("retina", "rocket", "brick", "coffee"),
                LayeredScene(SHAPE, planes=4, soft_edge_px=2.0, seed=104), False),
     BenchScene("blurry texture in focus", ("astronaut", "gravel", "immunohistochemistry",
@@ -85,15 +96,19 @@ def timed(fn: Any, *args: Any, repeat: int = 1) -> tuple[Any, float, float]:
     return out, best_wall, best_cpu
 
 
-def ambiguity(render_: SingleRender, blur: np.ndarray, confidence: np.ndarray,
-              texture_blur: float) -> dict[str, float]:
-    """On the blurry-texture scene: the in-focus plane against the other planes."""
-    focus = render_.blur == 0
-    if texture_blur == 0 or not focus.any():
+def ambiguity(bench: BenchScene, render_: SingleRender, params: ref.DefocusMapParams,
+              ours: ref.DefocusMap) -> dict[str, float]:
+    """Blurry texture at the focal plane: the in-focus plane against the same scene with
+    that plane's texture sharp (the map and its confidence there, both ways)."""
+    if bench.scene.blurry_texture_px == 0:
         return {}
-    return {"in_focus_blur_mean": float(blur[focus].mean()),
-            "in_focus_confidence": float(confidence[focus].mean()),
-            "other_confidence": float(confidence[~focus].mean())}
+    focus = render_.blur == 0
+    twin = render(replace(bench, scene=replace(bench.scene, blurry_texture_px=0.0)))
+    sharp = ref.defocus_map(twin.image, params)
+    return {"in_focus_blur_mean": float(ours.blur[focus].mean()),
+            "in_focus_confidence": float(ours.confidence[focus].mean()),
+            "sharp_twin_blur_mean": float(sharp.blur[focus].mean()),
+            "sharp_twin_confidence": float(sharp.confidence[focus].mean())}
 
 
 def confidence_ranking(err: np.ndarray, confidence: np.ndarray) -> dict[str, float]:
@@ -117,7 +132,7 @@ def accuracy(params: ref.DefocusMapParams, scenes: tuple[BenchScene, ...],
             "ours": {**blur_errors(ours.blur, r.blur, ours.blur_edges), "seconds": wall,
                      "cpu_seconds": cpu,
                      **confidence_ranking(ours.blur - r.blur, ours.confidence),
-                     **ambiguity(r, ours.blur, ours.confidence, bench.scene.blurry_texture_px)},
+                     **ambiguity(bench, r, params, ours)},
         }
         if matting:
             base, wall, cpu = timed(ref.defocus_map, r.image,
@@ -192,7 +207,7 @@ def tiled_map(img: np.ndarray, params: ref.DefocusMapParams, tile: int,
 
 
 def tiling(params: ref.DefocusMapParams, contexts: tuple[int, ...]) -> list[dict[str, Any]]:
-    r = render(SCENES[1])
+    r = render(SCENES[0])
     img = r.image
     noise, gscale = ref.image_statistics(img, params)
     whole = ref.defocus_map(img, params, noise, gscale).blur
@@ -213,11 +228,15 @@ def markdown(results: dict[str, Any]) -> str:
     lines = [
         "# Single-image defocus maps (seed 001)",
         "",
-        "`python -m benchmarks.defocus_map`. Six rendered 640×480 photographs of layered "
+        f"`python -m benchmarks.defocus_map`. {len(results['accuracy'])} rendered 640×480 "
+        "photographs of layered "
         "scenes (`kernels/render_single.py`: four planes, real scikit-image textures, shot "
         "noise at 20 000 e⁻ and read noise 0.002 unless said, σ from 0 to 4 px through a "
         "50 mm f/2 lens focused at 1.5 m). Seeds and texture sets differ from those the "
-        "defaults were chosen on. "
+        "defaults were chosen on. The photographs among the textures (rocket, chelsea, "
+        "coffee, astronaut, camera, moon, retina) have depth of field of their own, which the "
+        "truth counts as σ = 0; the 'sharp textures' scenes use only brick, gravel, grass, "
+        "immunohistochemistry and hubble_deep_field. "
         f"Machine: {machine_line(results['machine'])} (at the end; shared with other work, "
         "so timings are noisy and ratios within one run hold better).",
         "",
@@ -261,10 +280,11 @@ def markdown(results: dict[str, Any]) -> str:
     amb = next((r for r in results["accuracy"] if "in_focus_confidence" in r["ours"]), None)
     if amb:
         e = amb["ours"]
-        lines += ["", f"Blurry texture at the focal plane (true σ = 0, texture blurred by "
-                      f"2 px): the map reads {e['in_focus_blur_mean']:.2f} px there, with mean "
-                      f"confidence {e['in_focus_confidence']:.2f} against "
-                      f"{e['other_confidence']:.2f} on the other planes."]
+        lines += ["", "Blurry texture at the focal plane (true σ = 0, its texture blurred by "
+                      f"2 px): the map reads {e['in_focus_blur_mean']:.2f} px there with mean "
+                      f"confidence {e['in_focus_confidence']:.2f}; the same scene with that "
+                      f"texture sharp reads {e['sharp_twin_blur_mean']:.2f} px with confidence "
+                      f"{e['sharp_twin_confidence']:.2f}."]
     s = results["speed"]
     lines += ["", f"## Speed ({s['shape'][1]}×{s['shape'][0]}, whole map, best of "
                   f"{results['repeat']})", "",
@@ -283,7 +303,7 @@ def markdown(results: dict[str, Any]) -> str:
               f"{sr['seed_ratio']:.1f}. Here, in the same process: matting propagation "
               f"{sr['matting_seconds']:.2f} s against {sr['ours_seconds']:.2f} s, a ratio of "
               f"{sr['ratio']:.1f} (the matting solve is SuperLU on the 25-point Laplacian).",
-              "", "## Tiling (256² tiles, scene 'textured, focus far')", "",
+              "", f"## Tiling (256² tiles, scene '{SCENES[0].name}')", "",
               "| segment context px | halo px | RMS tiled − whole | share > 0.1 px "
               "| RMS vs truth, tiled | whole |",
               "| --- | --- | --- | --- | --- | --- |"]

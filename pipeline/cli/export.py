@@ -26,9 +26,9 @@ def export(store: Path, name: str, out: Path, index: int | None) -> None:
     arr = require_array(group, name)
     data = np.asarray(arr[...] if index is None else _plane(arr, index, name))
     leaf = name.split("/")[-1]
-    depth_like = leaf in ("depth", "delta_sigma", "aif_index")
+    depth_like = leaf in ("depth", "delta_sigma", "aif_index", "blur", "blur_edges")
     unit = dfd_attrs(group).get("depth_unit") if leaf == "depth" else (
-        "px" if leaf == "delta_sigma" else None)
+        "px" if leaf in ("delta_sigma", "blur", "blur_edges") else None)
     cmap = "turbo" if depth_like else ("magma" if leaf == "confidence" else None)
     write_array(data, out, leaf, unit, cmap)
     click.echo(f"export: {name} → {out}", err=True)
