@@ -55,6 +55,14 @@ def selected_frames(context: StackContext, frame: int | str | None) -> tuple[int
     return (frame,)
 
 
+def central_crop(context: StackContext, frame: int, side: int = 1024) -> np.ndarray:
+    """A central ``side × side`` crop of one frame, float32 in the working scale."""
+    _, h, w = context.shape
+    y0, x0 = max(0, (h - side) // 2), max(0, (w - side) // 2)
+    crop = np.asarray(context.frames[frame, y0 : y0 + side, x0 : x0 + side], np.float32)
+    return crop * np.float32(context.scale)
+
+
 @dataclass(frozen=True)
 class DefocusMapTile:
     """The per-tile work of the defocus map; picklable for process workers."""
@@ -100,8 +108,7 @@ class DefocusMapMethod:
         frames = selected_frames(context, section.frame)
         manifest = context.manifest
         single = isinstance(manifest, SingleManifest)
-        crop = context.central_crop()
-        stats = [image_statistics(crop[f], params) for f in frames]
+        stats = [image_statistics(central_crop(context, f), params) for f in frames]
         lens = manifest.lens if single else None
         side = manifest.focus_side if single else None
         compute = DefocusMapTile(backend, params, frames, tuple(s[0] for s in stats),
