@@ -16,7 +16,8 @@ import pytest
 import zarr
 
 from pipeline.config import load_pipeline_config
-from pipeline.scheduling.schedulers import Scheduling
+from pipeline.config.sections import ScheduleConfig
+from pipeline.scheduling.schedulers import kernel_threads
 from pipeline.simulate.focus_stack import SimulationSpec, simulate
 from pipeline.stages.depth import run_depth
 from pipeline.store.ingest import ingest
@@ -71,12 +72,12 @@ def test_local_schedulers_match_the_whole_image(tiled, tmp_path, scheduler, work
 
 def test_kernel_threads_never_oversubscribe():
     cores = os.cpu_count() or 1
-    assert Scheduling("threads", workers=2).kernel_threads(None) == max(1, cores // 2)
-    assert Scheduling("sync").kernel_threads(None) >= 1
-    assert Scheduling("sync").kernel_threads(3) == 3
+    assert kernel_threads(ScheduleConfig("threads", workers=2), None) == max(1, cores // 2)
+    assert kernel_threads(ScheduleConfig("sync"), None) >= 1
+    assert kernel_threads(ScheduleConfig("sync"), 3) == 3
     # threads of one process whose kernel calls take turns share every core
-    assert Scheduling("threads", workers=2).kernel_threads(None, serialised=True) == cores
-    assert Scheduling("processes", workers=2).kernel_threads(None, serialised=True) == max(
+    assert kernel_threads(ScheduleConfig("threads", workers=2), None, serialised=True) == cores
+    assert kernel_threads(ScheduleConfig("processes", workers=2), None, serialised=True) == max(
         1, cores // 2)
 
 

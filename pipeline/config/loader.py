@@ -168,6 +168,16 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
     raise InputError(where, f"expected {_describe(hint)}, got {value!r}")
 
 
+def _key_of_error(error: ValueError, section_type: type) -> str:
+    """The TOML key a section's ``ValueError`` is about: a :class:`ConfigValueError` says it;
+    a kernel's check names its field first ("window_radius must be ...")."""
+    if isinstance(error, ConfigValueError):
+        return error.key
+    names = [f.name for f in fields(section_type)]
+    first = str(error).split()[0] if str(error) else ""
+    return key_of(section_type, first if first in names else names[0])
+
+
 def build_config(layers: Sequence[Layer]) -> PipelineConfig:
     """The configuration of ``layers`` (later ones win), strictly checked."""
     for layer in layers:
@@ -186,10 +196,10 @@ def build_config(layers: Sequence[Layer]) -> PipelineConfig:
                 origin[key] = layer
         try:
             sections[section] = section_type(**values)
-        except ConfigValueError as e:
-            where = origin[e.key].where(section, e.key) if e.key in origin else \
-                f"{section}.{e.key}"
-            raise InputError(where, e.message) from None
+        except ValueError as e:
+            key = _key_of_error(e, section_type)
+            where = origin[key].where(section, key) if key in origin else f"{section}.{key}"
+            raise InputError(where, getattr(e, "message", str(e))) from None
     return PipelineConfig(**sections)
 
 

@@ -3,12 +3,12 @@
 These dataclasses are the one place where pipeline defaults live; ``configs/pipeline/
 default.toml`` spells them out for users and a test checks that the two agree. Where a kernel
 has a parameter object (:class:`~kernels.geometric.reference.GeometricParams`, ...), the section
-takes that object's defaults and builds it with :meth:`params`, so a default cannot drift
-between the kernel and the pipeline.
+*is* that object plus the pipeline's own keys (a subclass), and :meth:`params` hands the kernel
+its part: a default or a check cannot drift between the kernel and the pipeline.
 
-A section validates its own values in ``__post_init__`` and raises :class:`ConfigValueError`
-naming the key; :mod:`pipeline.config.loader` turns that into a one-line error naming where the
-value came from (a file, ``--set``, or a command-line option).
+A section validates its values in ``__post_init__`` (the kernel's own checks first) and raises
+``ValueError`` naming the field; :mod:`pipeline.config.loader` turns that into a one-line error
+naming where the value came from (a file, ``--set``, or a command-line option).
 """
 
 from __future__ import annotations
@@ -43,29 +43,14 @@ def _one_of(value: Any, key: str, choices: tuple[str, ...]) -> None:
     _check(value in choices, key, f"must be one of {', '.join(choices)}, got {value!r}")
 
 
-def _build(kind: type, section: Any, renamed: dict[str, str] | None = None) -> Any:
-    """A kernel's parameter object from the section's fields of the same names.
-
-    The kernel's ``ValueError`` names its field first ("window_radius must be ..."); it is
-    reported under the TOML key.
-    """
-    renamed = renamed or {}
-    names = [f.name for f in fields(kind)]
-    try:
-        return kind(**{n: getattr(section, n) for n in names})
-    except ValueError as e:
-        message = str(e)
-        first = message.split()[0] if message else ""
-        key = next((k for k, n in renamed.items() if n == first), first)
-        raise ConfigValueError(key if first in names else names[0], message) from None
+def kernel_part(kind: type, section: Any) -> Any:
+    """The kernel's parameter object inside a section that extends it."""
+    return kind(**{f.name: getattr(section, f.name) for f in fields(kind)})
 
 
 def key_of(section: type, name: str) -> str:
     """The TOML key of a field (``smoothness`` is ``lambda`` in ``[mrf]``)."""
-    for f in fields(section):
-        if f.name == name:
-            return f.metadata.get("key", name)
-    raise KeyError(name)
+    return getattr(section, "KEYS", {}).get(name, name)
 
 
 @dataclass(frozen=True)
@@ -122,26 +107,29 @@ class ScheduleConfig:
         if len(given) > 1:
             raise ConfigValueError(given[1], f"conflicts with {given[0]}")
 
+    @property
+    def kind(self) -> str:
+        """The scheduler that runs: a cluster address, scheduler file or local cluster means
+        ``distributed``."""
+        distributed = self.local_cluster or self.address or self.scheduler_file
+        return "distributed" if distributed else self.scheduler
+
+    @property
+    def worker_count(self) -> int:
+        return self.local_cluster or self.workers
+
 
 @dataclass(frozen=True)
-class GeometricConfig:
+class GeometricConfig(GeometricParams):
     """``[geometric]``: the Δσ search (§2.2), its blur bank, and what the method keeps."""
 
-    window_radius: int = GeometricParams.window_radius
-    shiftable_windows: bool = GeometricParams.shiftable_windows
-    window_switch_margin: float = GeometricParams.window_switch_margin
-    window_switch_noise: float = GeometricParams.window_switch_noise
-    points: int = GeometricParams.points
-    epsilon: float = GeometricParams.epsilon
-    noise_weight: float = GeometricParams.noise_weight
-    precision_scale: float = GeometricParams.precision_scale
     bank_ratio: float = 1.25
     sigma_min: float = 0.5
     truncate: float = 3.5
     keep_intermediates: bool = True
 
     def __post_init__(self) -> None:
-        self.params()
+        super().__post_init__()
         try:
             self.bank(1.0)
         except ValueError as e:
@@ -150,7 +138,7 @@ class GeometricConfig:
             raise ConfigValueError(key, str(e)) from None
 
     def params(self) -> GeometricParams:
-        return _build(GeometricParams, self)
+        return kernel_part(GeometricParams, self)
 
     def bank(self, reach: float) -> BlurBank:
         """The blur bank covering ``|Δσ| ≤ reach``."""
@@ -159,38 +147,23 @@ class GeometricConfig:
 
 
 @dataclass(frozen=True)
-class MRFConfig:
+class MRFConfig(MRFParams):
     """``[mrf]``: the MRF method (§2.1) and how it is tiled."""
 
-    optimizer: str = MRFParams.optimizer
-    levels: int = MRFParams.levels
-    smoothness: float = field(default=MRFParams.smoothness, metadata={"key": "lambda"})
-    truncation: float = MRFParams.truncation
-    window_radius: int = MRFParams.window_radius
-    edge_scale: float = MRFParams.edge_scale
-    scales: int = MRFParams.scales
-    iterations: int = MRFParams.iterations
-    quench: int = MRFParams.quench
-    t_start: float = MRFParams.t_start
-    t_end: float = MRFParams.t_end
-    t_refine: float = MRFParams.t_refine
-    seed: int = MRFParams.seed
-    relax: int = MRFParams.relax
-    relax_truncation: float = MRFParams.relax_truncation
-    noise_weight: float = MRFParams.noise_weight
-    precision_scale: float = MRFParams.precision_scale
     whole_image_pixels: int = 1 << 20
     tile_halo: int | str = 96
 
+    KEYS: ClassVar[dict[str, str]] = {"smoothness": "lambda"}
+
     def __post_init__(self) -> None:
-        self.params()
+        super().__post_init__()
         _check(self.whole_image_pixels >= 0, "whole_image_pixels", "must be >= 0 (0: always tile)")
         _check(self.tile_halo == "exact" or (isinstance(self.tile_halo, int)
                                               and self.tile_halo >= 0),
                "tile_halo", f'expected "exact" or pixels >= 0, got {self.tile_halo!r}')
 
     def params(self) -> MRFParams:
-        return _build(MRFParams, self, {"lambda": "smoothness"})
+        return kernel_part(MRFParams, self)
 
 
 @dataclass(frozen=True)
@@ -290,78 +263,46 @@ class MeshOptions:
 
 
 @dataclass(frozen=True)
-class RegisterConfig:
+class RegisterConfig(RegistrationParams):
     """``[register]``: ``dfd register`` (:mod:`kernels.registration`)."""
 
-    model: str = RegistrationParams.model
     reference: int | None = None
     separations: tuple[int, ...] = (1, 2, 4)
-    points: int = RegistrationParams.points
-    band_low: float = RegistrationParams.band_low
-    band_high: float = RegistrationParams.band_high
-    max_side: int = RegistrationParams.max_side
-    min_level_side: int = RegistrationParams.min_level_side
-    iterations: int = RegistrationParams.iterations
-    tolerance: float = RegistrationParams.tolerance
 
     def __post_init__(self) -> None:
-        self.params()
+        super().__post_init__()
         _check(bool(self.separations) and min(self.separations) >= 1 and 1 in self.separations,
                "separations", "must include 1 and only positive steps")
         _check(self.reference is None or self.reference >= 0, "reference",
                "must be a frame index >= 0")
 
     def params(self) -> RegistrationParams:
-        return _build(RegistrationParams, self)
+        return kernel_part(RegistrationParams, self)
 
 
 @dataclass(frozen=True)
-class DffConfig:
+class DffConfig(FocusParams):
     """``[dff]``: depth from focus (:mod:`kernels.focus`)."""
 
-    measure: str = FocusParams.measure
-    window_sigma: float = FocusParams.window_sigma
-    fit: str = FocusParams.fit
-    fit_points: int = FocusParams.fit_points
-    median_passes: int = FocusParams.median_passes
-    noise_weight: float = FocusParams.noise_weight
-    min_confidence: float = FocusParams.min_confidence
-
-    def __post_init__(self) -> None:
-        self.params()
-
     def params(self) -> FocusParams:
-        return _build(FocusParams, self)
+        return kernel_part(FocusParams, self)
 
 
 @dataclass(frozen=True)
-class AifConfig:
+class AifConfig(AifParams):
     """``[aif]``: ``dfd aif`` (:mod:`kernels.aif`, seed 004)."""
 
     input: str | None = None  # frames | registered | auto; default: as [depth] input
-    wavelet: str = AifParams.wavelet
-    levels: int = AifParams.levels
-    patch: int = AifParams.patch
-    stride: int = AifParams.stride
-    atoms: int = AifParams.atoms
-    sparsity: int = AifParams.sparsity
-    train_patches: int = AifParams.train_patches
-    train_iterations: int = AifParams.train_iterations
-    candidates: int = AifParams.candidates
-    low_block: int = AifParams.low_block
-    context: int = AifParams.context
-    detail_context: int = AifParams.detail_context
-    seed: int = AifParams.seed
     blend_sigma: float = 1.5
 
     def __post_init__(self) -> None:
-        self.params()
+        super().__post_init__()
         if self.input is not None:
             _one_of(self.input, "input", DepthConfig.INPUTS)
         _check(self.blend_sigma >= 0, "blend_sigma", "must be >= 0")
 
     def params(self) -> AifParams:
-        return _build(AifParams, self)
+        return kernel_part(AifParams, self)
 
 
 @dataclass(frozen=True)

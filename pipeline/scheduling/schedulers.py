@@ -38,38 +38,23 @@ def available_cores() -> int:
         return os.cpu_count() or 1
 
 
-@dataclass(frozen=True)
-class Scheduling:
-    scheduler: str = "sync"
-    workers: int = 1
-    local_cluster: int | None = None
-    address: str | None = None
-    scheduler_file: str | None = None
-    retries: int = 3
+def kernel_threads(schedule: ScheduleConfig, requested: int | None,
+                   serialised: bool = False) -> int:
+    """Threads per kernel call: ``requested``, or the cores each concurrent call can have.
 
-    @classmethod
-    def from_config(cls, cfg: ScheduleConfig) -> Scheduling:
-        """A cluster address, scheduler file or local cluster means ``distributed``."""
-        distributed = cfg.local_cluster or cfg.address or cfg.scheduler_file
-        return cls("distributed" if distributed else cfg.scheduler,
-                   cfg.local_cluster or cfg.workers, cfg.local_cluster, cfg.address,
-                   cfg.scheduler_file, cfg.retries)
-
-    def kernel_threads(self, requested: int | None, serialised: bool = False) -> int:
-        """Threads per kernel call: ``requested``, or the cores each concurrent call can have.
-
-        Threads of one process whose kernel calls take turns (``serialised`` backends) share
-        all cores. On a remote cluster this machine's cores say nothing about the workers', so
-        kernels run single-threaded there unless ``requested``: give workers one thread per core.
-        """
-        if requested:
-            return int(requested)
-        if self.scheduler == "distributed" and not self.local_cluster:
-            return 1
-        concurrent = self.workers
-        if self.scheduler == "sync" or (self.scheduler == "threads" and serialised):
-            concurrent = 1
-        return max(1, available_cores() // concurrent)
+    Threads of one process whose kernel calls take turns (``serialised`` backends) share all
+    cores. On a remote cluster this machine's cores say nothing about the workers', so kernels
+    run single-threaded there unless ``requested``: give workers one thread per core.
+    """
+    if requested:
+        return int(requested)
+    kind = schedule.kind
+    if kind == "distributed" and not schedule.local_cluster:
+        return 1
+    concurrent = schedule.worker_count
+    if kind == "sync" or (kind == "threads" and serialised):
+        concurrent = 1
+    return max(1, available_cores() // concurrent)
 
 
 class _TaskProgress(Callback):
@@ -87,7 +72,7 @@ class _TaskProgress(Callback):
 def run_tasks(
     task: Callable[[Any], Any],
     items: Sequence[Any],
-    scheduling: Scheduling,
+    schedule: ScheduleConfig,
     progress: Progress,
     setup: Callable[[], Any] | None = None,
 ) -> list[Any]:
@@ -97,7 +82,7 @@ def run_tasks(
     """
     if not items:
         return []
-    if scheduling.scheduler == "sync":
+    if schedule.kind == "sync":
         if setup:
             setup()
         results = []
@@ -105,13 +90,13 @@ def run_tasks(
             results.append(task(item))
             progress.advance()
         return results
-    if scheduling.scheduler == "distributed":
-        return _run_distributed(task, items, scheduling, progress, setup)
+    if schedule.kind == "distributed":
+        return _run_distributed(task, items, schedule, progress, setup)
     wrapped = _WithSetup(task, setup)
     delayed = [dask.delayed(wrapped, pure=False)(item) for item in items]
     with _TaskProgress(progress, {d.key for d in delayed}):
-        return list(dask.compute(*delayed, scheduler=scheduling.scheduler,
-                                 num_workers=scheduling.workers))
+        return list(dask.compute(*delayed, scheduler=schedule.kind,
+                                 num_workers=schedule.worker_count))
 
 
 @dataclass(frozen=True)
@@ -127,7 +112,7 @@ class _WithSetup:
         return self.task(item)
 
 
-def _run_distributed(task: Callable[[Any], Any], items: Sequence[Any], scheduling: Scheduling,
+def _run_distributed(task: Callable[[Any], Any], items: Sequence[Any], schedule: ScheduleConfig,
                      progress: Progress, setup: Callable[[], Any] | None) -> list[Any]:
     import logging
 
@@ -143,12 +128,12 @@ def _run_distributed(task: Callable[[Any], Any], items: Sequence[Any], schedulin
 
     cluster = None
     try:
-        if scheduling.address:
-            client = Client(scheduling.address, timeout=30)
-        elif scheduling.scheduler_file:
-            client = Client(scheduler_file=scheduling.scheduler_file, timeout=30)
+        if schedule.address:
+            client = Client(schedule.address, timeout=30)
+        elif schedule.scheduler_file:
+            client = Client(scheduler_file=schedule.scheduler_file, timeout=30)
         else:
-            cluster = LocalCluster(n_workers=scheduling.workers, threads_per_worker=1,
+            cluster = LocalCluster(n_workers=schedule.worker_count, threads_per_worker=1,
                                    processes=True, dashboard_address="127.0.0.1:0",
                                    silence_logs=logging.ERROR)
             client = Client(cluster)
@@ -157,7 +142,7 @@ def _run_distributed(task: Callable[[Any], Any], items: Sequence[Any], schedulin
     try:
         progress.note(f"Dask dashboard: {client.dashboard_link}")
         client.register_plugin(KernelSetup())
-        futures = client.map(task, list(items), pure=False, retries=scheduling.retries)
+        futures = client.map(task, list(items), pure=False, retries=schedule.retries)
         results = {}
         for future in as_completed(futures):
             results[future.key] = future.result()

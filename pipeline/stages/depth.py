@@ -23,11 +23,12 @@ import zarr
 from kernels import BackendSpec, BackendUnavailable, get_backend
 from pipeline import __version__
 from pipeline.config import PipelineConfig
+from pipeline.config.sections import ScheduleConfig
 from pipeline.errors import InputError
 from pipeline.methods import MethodPlan, get_method
 from pipeline.methods.base import StackContext
 from pipeline.progress import Progress
-from pipeline.scheduling.schedulers import Scheduling, run_tasks
+from pipeline.scheduling.schedulers import kernel_threads, run_tasks
 from pipeline.scheduling.tiles import TileGrid
 from pipeline.store.layout import STAGING, StagedOutputs, open_store, stack_manifest
 
@@ -66,7 +67,7 @@ class BackendSetup:
         get_backend(self.backend).describe()
 
 
-def start_backend(spec: BackendSpec, scheduling: Scheduling) -> BackendSpec:
+def start_backend(spec: BackendSpec, schedule: ScheduleConfig) -> BackendSpec:
     """The backend a run uses, started here: ``auto`` resolved, kernel threads set.
 
     A backend or device that cannot start is an InputError: the user asked for it.
@@ -76,7 +77,7 @@ def start_backend(spec: BackendSpec, scheduling: Scheduling) -> BackendSpec:
         backend.describe()
     except BackendUnavailable as e:
         raise InputError("--device" if spec.device else "backend", str(e)) from None
-    threads = scheduling.kernel_threads(spec.threads, backend.serialised)
+    threads = kernel_threads(schedule, spec.threads, backend.serialised)
     return backend.spec.with_threads(threads)
 
 
@@ -109,8 +110,7 @@ def run_depth(
     store = Path(store)
     group = open_store(store)
     manifest = stack_manifest(group)
-    scheduling = Scheduling.from_config(config.schedule)
-    backend = start_backend(config.depth.backend_spec(), scheduling)
+    backend = start_backend(config.depth.backend_spec(), config.schedule)
     source = input_array(group, config.depth.input)
     frames = group[source]
     name = config.depth.method
@@ -135,7 +135,7 @@ def run_depth(
     if done:
         progress.note(f"resuming: {len(done)} of {len(grid)} tiles already done")
     start = time.perf_counter()
-    run_tasks(TileJob(str(store), source, grid, plan, staged), todo, scheduling, progress,
+    run_tasks(TileJob(str(store), source, grid, plan, staged), todo, config.schedule, progress,
               setup=BackendSetup(backend))
     elapsed = time.perf_counter() - start
     provenance = {
