@@ -22,19 +22,18 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import machine_info, machine_line
+from benchmarks.common import machine_info, machine_line, rendered_dump
 from kernels import get_backend
 from pipeline.config import load_pipeline_config, with_overrides
 from pipeline.methods import get_method
 from pipeline.methods.base import StackContext
 from pipeline.scheduling.schedulers import available_cores
-from pipeline.simulate.focus_stack import SimulationSpec, simulate
+from pipeline.simulate.focus_stack import SimulationSpec
 from pipeline.stages.depth import run_depth
 from pipeline.store.ingest import ingest
 from pipeline.store.layout import open_store, stack_manifest
 
 ROOT = Path(__file__).resolve().parents[1]
-WORK = ROOT / "datasets" / "generated" / "scaling"
 
 
 def _best(fn, repeats: int) -> float:
@@ -53,16 +52,13 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=2)
     args = ap.parse_args()
     n = args.size
-    dump = WORK / f"dump-{n}"
-    if not (dump / "ground_truth_depth.npy").exists():
-        simulate(SimulationSpec(width=n, height=n, frames=13, mosaic=max(1, n // 1024)),
-                 dump, overwrite=True, quiet=True)
+    dump = rendered_dump(SimulationSpec(width=n, height=n, frames=13, mosaic=max(1, n // 1024)))
     base = load_pipeline_config(overrides={"depth": {"backend": args.backend},
                                            "geometric": {"keep_intermediates": False}})
     mpx = n * n / 1e6
 
     def store_for(tile: int) -> Path:
-        store = WORK / f"s-{n}-{tile}.zarr"
+        store = dump.with_name(f"{dump.name}-scaling-t{tile}.zarr")
         if not store.exists():
             ingest(dump, store, tile=tile, quiet=True)
         return store
