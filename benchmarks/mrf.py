@@ -18,6 +18,7 @@ Timings are wall-clock on whatever machine runs it; the results record the machi
 from __future__ import annotations
 
 import json
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -86,7 +87,7 @@ def compare_methods(
                 row[f"mrf_{opt}"] = _run(store, dump, cfg)
             rows.append(row)
             if progress:
-                print(_summary_line(row), flush=True)
+                print(_summary_line(row), file=sys.stderr, flush=True)
     return rows
 
 
