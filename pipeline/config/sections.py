@@ -307,7 +307,7 @@ class AifConfig(AifParams):
 
 
 @dataclass(frozen=True)
-class DefocusMapConfig:
+class DefocusMapConfig(DefocusMapParams):
     """``[defocus_map]``: the single-image defocus map (seed 001; :mod:`kernels.defocus_map`).
 
     ``frame``: which frame of a stack (an index, or ``"all"``); a single-image store needs
@@ -318,36 +318,9 @@ class DefocusMapConfig:
 
     frame: int | str | None = None
     whole_image_pixels: int = 1 << 22
-    reblur_sigmas: tuple[float, ...] = DefocusMapParams.reblur_sigmas
-    gradient_sigma: float = DefocusMapParams.gradient_sigma
-    edge_model: str = DefocusMapParams.edge_model
-    line_threshold: float = DefocusMapParams.line_threshold
-    truncate: float = DefocusMapParams.truncate
-    canny_high: float = DefocusMapParams.canny_high
-    canny_low_ratio: float = DefocusMapParams.canny_low_ratio
-    noise_threshold: float = DefocusMapParams.noise_threshold
-    max_blur: float = DefocusMapParams.max_blur
-    consistency: float = DefocusMapParams.consistency
-    cleanup: str = DefocusMapParams.cleanup
-    guided_radius: int = DefocusMapParams.guided_radius
-    guided_epsilon: float = DefocusMapParams.guided_epsilon
-    presmooth: str = DefocusMapParams.presmooth
-    l0_lambda: float = DefocusMapParams.l0_lambda
-    segment_sigma: float = DefocusMapParams.segment_sigma
-    segment_k: float = DefocusMapParams.segment_k
-    segment_min_size: int = DefocusMapParams.segment_min_size
-    propagation: str = DefocusMapParams.propagation
-    matting_lambda: float = DefocusMapParams.matting_lambda
-    matting_epsilon: float = DefocusMapParams.matting_epsilon
-    precision_px: float = DefocusMapParams.precision_px
-    ambiguity_blur: float = DefocusMapParams.ambiguity_blur
-    support_edges: float = DefocusMapParams.support_edges
-    agreement_px: float = DefocusMapParams.agreement_px
-    noise_floor: float = DefocusMapParams.noise_floor
-    segment_context: int = DefocusMapParams.segment_context
 
     def __post_init__(self) -> None:
-        self.params()
+        super().__post_init__()
         _check(self.frame is None or self.frame == "all"
                or (isinstance(self.frame, int) and self.frame >= 0),
                "frame", f'must be a frame index >= 0 or "all", got {self.frame!r}')
@@ -355,7 +328,7 @@ class DefocusMapConfig:
                "must be >= 0 (0: always tile)")
 
     def params(self) -> DefocusMapParams:
-        return _build(DefocusMapParams, self)
+        return kernel_part(DefocusMapParams, self)
 
 
 @dataclass(frozen=True)
