@@ -16,6 +16,8 @@ Noise and Canny's reference are measured once per frame on a central crop and pa
 tile. Up to ``defocus_map.whole_image_pixels`` the image is one tile (exact); beyond, the
 store's tiles get the halo of :func:`kernels.defocus_map.reference.halo` (segments cut by a
 block edge then differ from the whole image's; ``benchmarks/DEFOCUS_MAP.md`` measures it).
+With ``propagation = "matting"`` (a direct sparse solve, 1.9 GB at 640×480) whole images go
+up to 1 Mpx at most.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from pipeline.store.layout import OutputSpec
 from pipeline.store.manifest import SingleManifest
 
 PREFIX = "defocus_map/"
+MATTING_WHOLE_PIXELS = 1 << 20
 
 
 def selected_frames(context: StackContext, frame: int | str | None) -> tuple[int, ...]:
@@ -113,7 +116,10 @@ class DefocusMapMethod:
         side = manifest.focus_side if single else None
         compute = DefocusMapTile(backend, params, frames, tuple(s[0] for s in stats),
                                  tuple(s[1] for s in stats), context.scale, single, lens, side)
-        whole = h * w <= section.whole_image_pixels
+        # the matting solve is direct (about 6 kB per pixel): whole images only up to 1 Mpx
+        limit = section.whole_image_pixels if params.propagation == "segments" \
+            else min(section.whole_image_pixels, MATTING_WHOLE_PIXELS)
+        whole = h * w <= limit
         chunk = int(context.frames.chunks[-1])
         tile = -(-max(h, w) // chunk) * chunk if whole else None
         if single:
