@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 from dataclasses import asdict
 from datetime import UTC, datetime
@@ -31,7 +29,8 @@ import numpy as np
 from scipy.optimize import curve_fit
 from scipy.special import erf
 
-from kernels.backends import available_backends, get_backend
+from benchmarks.common import machine_info, machine_line
+from kernels.backends import BackendSpec, available_backends, get_backend
 from kernels.optics import calibrate_blur_depth
 from kernels.render_structured import (
     Camera,
@@ -171,7 +170,7 @@ def curve_fit_seconds_per_profile(image: np.ndarray, centre0: float, samples: in
     pattern = sl.StripePattern(16.0, 0.5)
     params = sl.FitParams()
     windows = sl.stripe_windows(image.shape[1], centre0, pattern, params)
-    full = np.flatnonzero(windows.count == params.max_samples(pattern))
+    full = np.flatnonzero(windows.count == windows.count.max())
     picks = [(int(rng.integers(image.shape[0])), int(rng.choice(full))) for _ in range(samples)]
     start = time.perf_counter()
     for y, j in picks:
@@ -193,7 +192,7 @@ def speed(backends: list[str], quick: bool) -> dict:
     floor = sl.reach_floor(r.flat, r.dark)
     cal = sl.calibration_blur(r.calibration, r.calibration_phases_px, r.calibration_depth_mm,
                               pattern, params, ambient=sl.ambient_ratio(r.flat, r.dark),
-                              fit=get_backend(backends[-1]).fit_stripes)
+                              fit=get_backend(BackendSpec(backends[-1])).fit_stripes)
     curve = calibrate_blur_depth(cal.depth_mm, cal.sigma_px, r.working_range, "spline")
     out: dict = {"set": "640×480, 4 phase-shifted frames (normalise, fit, fuse, depth)"}
 
@@ -206,7 +205,7 @@ def speed(backends: list[str], quick: bool) -> dict:
 
     profiles = 0
     for name in backends:
-        fit = get_backend(name).fit_stripes
+        fit = get_backend(BackendSpec(name)).fit_stripes
         one_set(fit)  # compile and warm up
         repeats = 1 if (name == "numpy" or quick) else 3
         walls, cpus = [], []
@@ -241,10 +240,9 @@ def _fmt(x: float, digits: int = 3) -> str:
 def markdown(result: dict) -> str:
     lines = ["# Structured-light depth from defocus (seed 002)", "",
              f"Generated {result['when']} by `python -m benchmarks.structured_light"
-             f"{' --quick' if result['quick'] else ''}` on {result['machine']['cpu']} "
-             f"({result['machine']['cores']} cores, load average {result['machine']['load']} "
-             "at the start: the machine was shared, so wall times are high; ratios are in one "
-             "run).", "",
+             f"{' --quick' if result['quick'] else ''}` on {machine_line(result['machine'])} "
+             "(at the start; the machine was shared with other jobs, so wall times are high: "
+             "compare CPU times and the ratios, measured in one run).", "",
              "Rendered by `kernels.render_structured`: a projector focused at 380 mm (aperture "
              "radius 4.4 mm, Gaussian PSF) casts 16 px stripes (duty ½) at 4 phases on a "
              "textured scene in the working range 395–445 mm; a 16 mm camera with 5 µm "
@@ -301,16 +299,6 @@ def markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="320×240 scenes, fewer repeats")
@@ -319,15 +307,13 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     shape = (240, 320) if args.quick else (480, 640)
     usable = [n for n, d in available_backends().items() if isinstance(d, dict)]
-    backend = get_backend(args.backend)
+    backend = get_backend(BackendSpec(args.backend))
     result = {"when": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"), "quick": args.quick,
-              "machine": {"cpu": _cpu_name(),
-                          "cores": os.cpu_count(),
-                          "load": " ".join(f"{x:.1f}" for x in os.getloadavg())},
+              "machine": machine_info(),
               "params": ", ".join(f"{k} = {v}" for k, v in asdict(sl.FitParams()).items()),
               "backend": backend.name, "backends": usable}
-    result["accuracy"] = accuracy(shape, backend.fit_stripes)
     result["speed"] = speed(usable, args.quick)
+    result["accuracy"] = accuracy(shape, backend.fit_stripes)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "STRUCTURED_LIGHT.md").write_text(markdown(result))
     (args.out / "results").mkdir(exist_ok=True)

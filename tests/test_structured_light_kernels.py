@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from kernels.backends import BACKENDS, get_backend
+from kernels.backends import BACKENDS, BackendSpec, get_backend
 from kernels.render_structured import stripe_pattern
 from kernels.runtime import BackendUnavailable
 from kernels.structured_light import reference as sl
@@ -37,7 +37,7 @@ EPS32 = float(np.finfo(np.float32).eps)
 def backend(request):
     """Each fast backend that starts here; an explicit skip with the reason otherwise."""
     try:
-        b = get_backend(request.param)
+        b = get_backend(BackendSpec(request.param))
         b.describe()
     except (BackendUnavailable, ImportError) as e:
         pytest.skip(f"{request.param} cannot start here: {e}")
@@ -152,10 +152,10 @@ def test_empty_and_narrow_tiles(backend):
 def test_a_missing_device_is_reported_not_replaced(name, device):
     image, centre0, pattern = _case(6, (9, 40), 16.0, 0.5)
     try:
-        get_backend(name).describe()
+        get_backend(BackendSpec(name)).describe()
     except (BackendUnavailable, ImportError) as e:
         pytest.skip(f"{name} cannot start here: {e}")
-    backend = get_backend(name, device=device)
+    backend = get_backend(BackendSpec(name, device=device))
     try:
         backend.describe()
     except BackendUnavailable:

@@ -822,9 +822,11 @@ def _orientation_flats(frames: NDArray, centres0: Sequence[float], orientations:
 
 def plan_frames(frames: ArrayLike, phases_px: Sequence[float], pattern: StripePattern,
                 orientations: Sequence[str] | None = None, flat: ArrayLike | None = None,
-                dark: ArrayLike | None = None, floor: float = 0.0) -> FramePlan:
-    """:class:`FramePlan` from whole frames (or a central crop of them, at column and row 0):
-    observed stripe centres and the normalised levels (:func:`scene_levels`)."""
+                dark: ArrayLike | None = None, floor: float = 0.0,
+                origin: tuple[int, int] = (0, 0)) -> FramePlan:
+    """:class:`FramePlan` from whole frames, or a crop of them whose first pixel is image
+    pixel ``origin``: observed stripe centres and the normalised levels (:func:`scene_levels`).
+    """
     f = np.asarray(frames, np.float32)
     n = f.shape[0]
     orientations = tuple(orientations or [pattern.orientation] * n)
@@ -833,7 +835,8 @@ def plan_frames(frames: ArrayLike, phases_px: Sequence[float], pattern: StripePa
                          f"and {len(orientations)}")
     nominal = [nominal_centre0(p, pattern) for p in phases_px]
     plain = normalise(f, None, dark)
-    centres = tuple(observed_centre0(_oriented(plain[k], orientations[k]), nominal[k], pattern)
+    centres = tuple(observed_centre0(_oriented(plain[k], orientations[k]), nominal[k], pattern,
+                                     origin[1] if orientations[k] == "vertical" else origin[0])
                     for k in range(n))
     flats = _orientation_flats(f, centres, orientations, pattern, flat, dark)
     levels = []
@@ -912,15 +915,37 @@ def _weighted_median(x: NDArray, w: NDArray) -> float:
     return float(x[order][np.searchsorted(cw, 0.5 * cw[-1])])
 
 
+def rig_ambient(frames: ArrayLike, plan: FramePlan, pattern: StripePattern,
+                flat: ArrayLike | None = None, dark: ArrayLike | None = None) -> float | None:
+    """The rig's ambient-to-projector ratio ``A/L`` from what the scene was taken with, or
+    ``None`` where the scene's levels are fitted per profile (calibrate the same way).
+
+    Flat and dark: :func:`ambient_ratio`. A flat alone: ``b/c`` of the normalised scene. A dark
+    alone: against the stand-in flat of equally shifted frames (:func:`flat_from_phases`).
+    """
+    if plan.levels and plan.levels[0] is None:
+        return None
+    if flat is not None:
+        return ambient_ratio(flat, dark, plan.levels[0])
+    f = np.asarray(frames, np.float32)
+    o = plan.orientations[0]
+    members = [k for k in range(len(f)) if plan.orientations[k] == o]
+    stand_in = flat_from_phases(f[members], [plan.centres0[k] for k in members], pattern, dark)
+    return None if stand_in is None or dark is None else ambient_ratio(stand_in, dark)
+
+
 def calibration_blur(frames: ArrayLike, phases_px: Sequence[float], depth_mm: Sequence[float],
                      pattern: StripePattern, params: FitParams,
-                     orientations: Sequence[str] | None = None, ambient: float = 0.0,
-                     fit: FitStripes = fit_stripes) -> CalibrationBlur:
+                     orientations: Sequence[str] | None = None, ambient: float | None = 0.0,
+                     fit: FitStripes = fit_stripes,
+                     origin: tuple[int, int] = (0, 0)) -> CalibrationBlur:
     """``σ`` of a flat target at each known depth (§4.6), measured as a scene is (same
     profiles, same fit), so that the fit's own biases cancel in the calibration curve.
 
     The target's albedo is taken as uniform; its levels follow from its mean and the rig's
-    ambient ratio ``ambient`` (:func:`calibration_levels`).
+    ambient ratio ``ambient`` (:func:`calibration_levels`, :func:`rig_ambient`); ``None`` fits
+    them per profile, as a scene without flat and dark frames is. ``frames`` may be a crop whose
+    first pixel is image pixel ``origin``.
     """
     f = np.asarray(frames, np.float32)
     n = f.shape[0]
@@ -930,9 +955,11 @@ def calibration_blur(frames: ArrayLike, phases_px: Sequence[float], depth_mm: Se
     sig, spread, count = np.full(n, np.nan), np.full(n, np.nan), np.zeros(n, np.int64)
     for k in range(n):
         image = _oriented(f[k], orientations[k])
-        centre0 = observed_centre0(image, nominal_centre0(phases_px[k], pattern), pattern)
-        levels = calibration_levels(period_mean(image, pattern), pattern, ambient)
-        fits = fit(average_along(image, params.along), centre0, pattern, params, 0, levels)
+        x0 = origin[1] if orientations[k] == "vertical" else origin[0]
+        centre0 = observed_centre0(image, nominal_centre0(phases_px[k], pattern), pattern, x0)
+        levels = None if ambient is None else calibration_levels(period_mean(image, pattern),
+                                                                 pattern, ambient)
+        fits = fit(average_along(image, params.along), centre0, pattern, params, x0, levels)
         ok = fits.confidence > 0
         count[k] = int(ok.sum())
         if count[k] < 3:

@@ -12,8 +12,9 @@ from pipeline.cli.options import cli_config, config_options
 @click.command()
 @click.argument("store", type=click.Path(path_type=Path))
 @click.option("--method", default=None,
-              help="geometric | dff | mrf | defocus-map (default: geometric if calibrated, "
-                   "dff if not, defocus-map for a single image).")
+              help="geometric | dff | mrf | defocus-map | structured-light (default: "
+                   "geometric if calibrated, dff if not, defocus-map for a single image, "
+                   "structured-light for projected stripes).")
 @click.option("--frame", default=None,
               help="defocus-map on a stack: a frame index, or all.")
 @click.option("--k", "k", type=int, default=None, help="K-pair step (default round(0.35 N)).")

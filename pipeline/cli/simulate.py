@@ -2,7 +2,9 @@
 
 ``--kind stack`` (the default) renders a focus sweep (:mod:`pipeline.simulate.focus_stack`);
 ``--kind single`` one photograph of a layered scene with ``ground_truth_blur.npy`` and
-``ground_truth_depth.npy`` (:mod:`pipeline.simulate.single_image`, CONTRACT §4).
+``ground_truth_depth.npy`` (:mod:`pipeline.simulate.single_image`, CONTRACT §4);
+``--kind structured-light`` phase-shifted stripes with flat, dark and calibration frames
+(:mod:`pipeline.simulate.structured_light`, CONTRACT §5).
 """
 
 from __future__ import annotations
@@ -15,12 +17,15 @@ import click
 from pipeline.errors import InputError
 
 SINGLE_ONLY = ("planes", "sigma_max", "focus_side", "soft_edge", "blurry_texture", "slanted")
+STRUCTURED_ONLY = ("phases", "period", "duty", "orientation", "projector_focus", "aperture",
+                   "psf", "camera_focus", "calibration_depths", "no_flat", "no_dark")
 
 
 @click.command()
 @click.option("--out", type=click.Path(path_type=Path), required=True)
-@click.option("--kind", type=click.Choice(["stack", "single"]), default="stack",
-              show_default=True, help="A focus stack, or one photograph (seed 001).")
+@click.option("--kind", type=click.Choice(["stack", "single", "structured-light"]),
+              default="stack", show_default=True,
+              help="A focus stack, one photograph (seed 001), or projected stripes (seed 002).")
 @click.option("--planes", type=int, default=4, show_default=True,
               help="single: planes of the layered scene, backdrop included.")
 @click.option("--sigma-max", type=float, default=4.0, show_default=True,
@@ -32,8 +37,29 @@ SINGLE_ONLY = ("planes", "sigma_max", "focus_side", "soft_edge", "blurry_texture
 @click.option("--blurry-texture", type=float, default=0.0, show_default=True,
               help="single: blur the in-focus plane's texture by this σ (px): the ambiguity.")
 @click.option("--slanted", is_flag=True, help="single: a slanted backdrop.")
-@click.option("--scene", default="gradient", show_default=True,
-              help="gradient | staircase | dome | waves | flat")
+@click.option("--scene", default=None,
+              help="stack: gradient (default) | staircase | dome | waves | flat; "
+                   "structured-light: staircase (default) | plane | tilted | dome | waves")
+@click.option("--phases", type=int, default=4, show_default=True,
+              help="structured-light: frames, at equally spaced stripe phases.")
+@click.option("--period", type=float, default=16.0, show_default=True,
+              help="structured-light: stripe period (px).")
+@click.option("--duty", type=float, default=0.5, show_default=True,
+              help="structured-light: lit share of a period.")
+@click.option("--orientation", default="vertical", show_default=True,
+              help="structured-light: vertical | horizontal stripes.")
+@click.option("--projector-focus", type=float, default=380.0, show_default=True,
+              help="structured-light: the projector's focus distance (mm).")
+@click.option("--aperture", type=float, default=4.4, show_default=True,
+              help="structured-light: the projector's aperture radius (mm).")
+@click.option("--psf", default="gaussian", show_default=True,
+              help="structured-light: the projector's PSF, gaussian | pillbox.")
+@click.option("--camera-focus", type=float, default=None,
+              help="structured-light: focus the camera here (mm); default: sharp everywhere.")
+@click.option("--calibration-depths", type=int, default=7, show_default=True,
+              help="structured-light: flat-target frames across the range ±5 mm.")
+@click.option("--no-flat", is_flag=True, help="structured-light: no flat frame.")
+@click.option("--no-dark", is_flag=True, help="structured-light: no dark frame.")
 @click.option("--texture", default="gravel", show_default=True,
               help="A scikit-image sample name or an image file (single: a comma-separated "
                    "list, one per plane).")
@@ -73,7 +99,25 @@ def simulate(out: Path, kind: str, size: str, depth_range: tuple[float, float] |
     except ValueError:
         raise InputError("--size", f"expected WIDTHxHEIGHT, got {size!r}") from None
     single = {k: kw.pop(k) for k in SINGLE_ONLY}
-    if kind == "single":
+    structured = {k: kw.pop(k) for k in STRUCTURED_ONLY}
+    scene = kw.pop("scene")
+    if kind == "structured-light":
+        from pipeline.simulate.structured_light import StructuredLightSpec, simulate_structured
+
+        spec = StructuredLightSpec(
+            scene=scene or "staircase", texture=kw["texture"], width=width, height=height,
+            phases=structured["phases"], period_px=structured["period"],
+            duty=structured["duty"], orientation=structured["orientation"],
+            depth_range=tuple(depth_range) if depth_range else (395.0, 445.0),
+            projector_focus_mm=structured["projector_focus"],
+            aperture_radius_mm=structured["aperture"], psf=structured["psf"],
+            camera_focus_mm=structured["camera_focus"],
+            calibration_depths=structured["calibration_depths"],
+            flat=not structured["no_flat"], dark=not structured["no_dark"],
+            read_noise=kw["read_noise"], full_well=kw["full_well"], dtype=kw["dtype"],
+            seed=kw["seed"])
+        simulate_structured(spec, out, overwrite=overwrite)
+    elif kind == "single":
         from pipeline.simulate.single_image import SingleImageSpec, simulate_single
 
         spec = SingleImageSpec(texture=kw["texture"], width=width, height=height,
@@ -84,7 +128,8 @@ def simulate(out: Path, kind: str, size: str, depth_range: tuple[float, float] |
         from pipeline.simulate.focus_stack import SimulationSpec
         from pipeline.simulate.focus_stack import simulate as run
 
-        spec = SimulationSpec(width=width, height=height, depth_range=depth_range, **kw)
+        spec = SimulationSpec(width=width, height=height, depth_range=depth_range,
+                              scene=scene or "gradient", **kw)
         run(spec, out, overwrite=overwrite, quiet=quiet)
     if not quiet:
         click.echo(f"simulate: wrote {out}", err=True)

@@ -22,8 +22,10 @@ from kernels.defocus_map.reference import DefocusMapParams
 from kernels.focus import FocusParams
 from kernels.geometric.reference import GeometricParams
 from kernels.mrf.reference import MRFParams
+from kernels.optics import BLUR_DEPTH_MODELS
 from kernels.registration import RegistrationParams
 from kernels.scale_space import BlurBank
+from kernels.structured_light.reference import FitParams
 
 
 class ConfigValueError(ValueError):
@@ -332,6 +334,33 @@ class DefocusMapConfig(DefocusMapParams):
 
 
 @dataclass(frozen=True)
+class StructuredLightConfig(FitParams):
+    """``[structured_light]``: projected stripes (seed 002; :mod:`kernels.structured_light`).
+
+    The kernel's profile fit and fusion, plus: ``model``, the calibration curve (``spline``
+    or ``thin-lens``, :func:`kernels.optics.calibrate_blur_depth`); ``reach``: a pixel whose
+    ``flat − dark`` is below this share of its 99th percentile is not reached by the pattern;
+    ``calibration_crop`` and ``plan_crop``: the central crops (px) the calibration blur and the
+    frames' stripe positions and levels are measured on.
+    """
+
+    model: str = "spline"
+    reach: float = 0.05
+    calibration_crop: int = 512
+    plan_crop: int = 1024
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _one_of(self.model, "model", BLUR_DEPTH_MODELS)
+        _check(0.0 <= self.reach < 1.0, "reach", "must be in [0, 1)")
+        for key in ("calibration_crop", "plan_crop"):
+            _check(getattr(self, key) >= 32, key, "must be >= 32 px")
+
+    def params(self) -> FitParams:
+        return kernel_part(FitParams, self)
+
+
+@dataclass(frozen=True)
 class PipelineConfig:
     """Every section of the pipeline configuration (``configs/pipeline/default.toml``)."""
 
@@ -346,3 +375,4 @@ class PipelineConfig:
     dff: DffConfig = field(default_factory=DffConfig)
     aif: AifConfig = field(default_factory=AifConfig)
     defocus_map: DefocusMapConfig = field(default_factory=DefocusMapConfig)
+    structured_light: StructuredLightConfig = field(default_factory=StructuredLightConfig)

@@ -2,7 +2,8 @@
 
 With ``--method auto`` (the default) the store's manifest picks one
 (:meth:`pipeline.store.manifest.Manifest.default_method`): ``geometric`` for calibrated sweeps,
-``dff`` for uncalibrated ones, ``defocus-map`` for single images.
+``dff`` for uncalibrated ones, ``defocus-map`` for single images, ``structured-light`` for
+projected stripes.
 """
 
 from __future__ import annotations
@@ -13,12 +14,14 @@ from pipeline.methods.defocus_map import DefocusMapMethod
 from pipeline.methods.dff import DffMethod
 from pipeline.methods.geometric import GeometricMethod
 from pipeline.methods.mrf import MRFMethod
+from pipeline.methods.structured_light import StructuredLightMethod
 
 METHODS: dict[str, type[DepthMethod]] = {
     GeometricMethod.name: GeometricMethod,
     DffMethod.name: DffMethod,
     MRFMethod.name: MRFMethod,
     DefocusMapMethod.name: DefocusMapMethod,
+    StructuredLightMethod.name: StructuredLightMethod,
 }
 
 

@@ -52,6 +52,22 @@ class Acquisition:
     def n_frames(self) -> int:
         return self.manifest.n_frames
 
+    def read_auxiliary(self, name: str) -> NDArray:
+        """The manifest's auxiliary images ``name`` (``(M, H, W)``, luminance in the frames'
+        dtype), each checked against the frames' shape and pixel type."""
+        out = []
+        for where, file in self.manifest.auxiliary_images()[name]:
+            path = self.source / file
+            lum, _ = split_color(check_pixels(read_image(path), str(path)), str(path))
+            if lum.shape != self.shape:
+                raise InputError(f"{where} ({file})", f"image shape {lum.shape} differs from "
+                                                      f"the frames' {self.shape}")
+            if lum.dtype != self.dtype:
+                raise InputError(f"{where} ({file})", f"pixel type {lum.dtype} differs from "
+                                                      f"the frames' {self.dtype}")
+            out.append(lum)
+        return np.stack(out)
+
     def read_frame(self, k: int) -> tuple[NDArray, NDArray | None]:
         """Frame ``k`` as ``(luminance, colour or None)``, both in the file's own dtype."""
         if self.multipage is not None:
@@ -214,6 +230,10 @@ def open_dump(path: str | Path) -> Acquisition:
             if not f.is_file():
                 raise InputError(f"{manifest_path}: frames[{k}].file", f"{name} not found")
             files.append(f)
+        for images in manifest.auxiliary_images().values():
+            for where, name in images:
+                if not (path / name).is_file():
+                    raise InputError(f"{manifest_path}: {where}", f"{name} not found")
         return _finish(Acquisition(path, manifest, files))
     files, skipped = _image_files(path)
     if not files:

@@ -77,6 +77,10 @@ class StoreWriter:
                 dst[:, band] = src[:n, band]
         shutil.rmtree(self.partial / st.STAGING)
         manifest = manifest or acq.manifest
+        for name in manifest.auxiliary_images():  # e.g. flat, dark and calibration frames
+            images = acq.read_auxiliary(name)
+            self.group.create_array(name, data=images, chunks=(1,) + t,
+                                    dimension_names=("z", "y", "x"))
         pixel = manifest.optics.object_pixel_mm() if manifest.optics else None
         self.group.attrs["ome"] = st.ome_metadata(*manifest.z_scale(), pixel,
                                                   None if pixel is None else "mm")

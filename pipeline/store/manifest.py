@@ -29,6 +29,7 @@ from kernels.optics import (
     Sweep,
     ThinLens,
 )
+from kernels.structured_light.reference import ORIENTATIONS, StripePattern
 from pipeline.errors import InputError, optics_errors
 
 FORMAT = "dfd-acquisition/1"
@@ -161,6 +162,11 @@ class Manifest(ABC):
     def declared_range(self) -> tuple[float, float] | None:
         """The working range the manifest states, if it states one."""
         return None
+
+    def auxiliary_images(self) -> dict[str, tuple[tuple[str, str], ...]]:
+        """Images beside the frames that ingest stores as arrays: array name → ``(field, file)``
+        for each of its frames (the field names the manifest entry in errors)."""
+        return {}
 
 
 @dataclass(frozen=True)
@@ -423,10 +429,179 @@ class SingleManifest(Manifest):
                                              "magnification")})
 
 
+@dataclass(frozen=True)
+class CalibrationFrame:
+    """A frame of a flat target at a known distance, under the scene's stripe pattern."""
+
+    file: str
+    phase_px: float
+    depth_mm: float
+    orientation: str
+
+
+@dataclass(frozen=True)
+class StructuredManifest(Manifest):
+    """Projected stripes (CONTRACT §5, seed 002): frames of the scene under the stripe pattern
+    at several phase shifts, optionally a ``flat`` (uniform projector light) and a ``dark``
+    (projector off) frame, and ``calibration`` frames of a flat target at known ``depth_mm``.
+
+    ``projector``: ``pattern`` (``"stripes"``), ``period_px`` (at least 3), ``duty`` (default
+    ½), ``orientation`` (``"vertical"``, the default, or ``"horizontal"``), as the camera sees
+    them. Each frame has its ``phase_px`` (or a top-level ``phases_px`` list gives them all) and
+    may override the orientation. Calibration frames need 3 or more distinct depths; their
+    ``phase_px`` defaults to 0. The working range is ``depth_range_mm``, else the calibrated
+    span. Depth is the object distance in mm. ``optics`` is optional (``pixel_size_mm`` and
+    ``magnification`` give meshes their lateral scale).
+    """
+
+    pattern: StripePattern | None = None
+    phases_px: tuple[float, ...] = ()
+    orientations: tuple[str, ...] = ()
+    flat: str | None = None
+    dark: str | None = None
+    calibration: tuple[CalibrationFrame, ...] = ()
+    depth_range_mm: tuple[float, float] | None = None
+
+    sweep_kind: ClassVar[str] = "structured"
+    min_frames: ClassVar[int] = 1
+
+    @property
+    def depth_unit(self) -> str:
+        return "mm"
+
+    def z_scale(self) -> tuple[float, str]:
+        return 1.0, "frame"
+
+    def default_method(self, blur_slope: float | None = None) -> str:
+        return "structured-light"
+
+    @property
+    def declared_range(self) -> tuple[float, float] | None:
+        return self.depth_range_mm
+
+    def working_range(self) -> tuple[float, float]:
+        """``depth_range_mm``, or the span of the calibration depths."""
+        if self.depth_range_mm is not None:
+            return self.depth_range_mm
+        depths = [c.depth_mm for c in self.calibration]
+        return min(depths), max(depths)
+
+    def auxiliary_images(self) -> dict[str, tuple[tuple[str, str], ...]]:
+        out: dict[str, tuple[tuple[str, str], ...]] = {}
+        if self.flat is not None:
+            out["structured/flat"] = (("flat", self.flat),)
+        if self.dark is not None:
+            out["structured/dark"] = (("dark", self.dark),)
+        out["structured/calibration"] = tuple((f"calibration[{k}].file", c.file)
+                                              for k, c in enumerate(self.calibration))
+        return out
+
+    @classmethod
+    def parse(cls, m: dict[str, Any], files: tuple[str, ...], where: str) -> Manifest:
+        pattern = cls._pattern(m.get("projector"), where)
+        frames = m["frames"]
+        listed = m.get("phases_px")
+        if listed is not None:
+            if not isinstance(listed, list) or len(listed) != len(frames):
+                count = len(listed) if isinstance(listed, list) else listed
+                raise InputError(f"{where}: phases_px", f"{count} phases for {len(frames)} "
+                                                        "frames: give one phase per frame")
+            for k, fr in enumerate(frames):
+                if "phase_px" in fr and fr["phase_px"] != listed[k]:
+                    raise InputError(f"{where}: frames[{k}].phase_px",
+                                     f"{fr['phase_px']!r} contradicts phases_px[{k}] = "
+                                     f"{listed[k]!r}")
+                fr["phase_px"] = listed[k]
+        phases, orientations = [], []
+        for k, fr in enumerate(frames):
+            if "phase_px" not in fr:
+                raise InputError(f"{where}: frames[{k}].phase_px",
+                                 "missing: each frame of a structured-light acquisition needs "
+                                 "the phase of its stripes")
+            fr["phase_px"] = number(fr["phase_px"], f"{where}: frames[{k}].phase_px")
+            phases.append(fr["phase_px"])
+            orientations.append(cls._orientation(fr.get("orientation", pattern.orientation),
+                                                 f"{where}: frames[{k}].orientation"))
+        m["phases_px"] = phases
+        images = {}
+        for key in ("flat", "dark"):
+            if m.get(key) is not None and not isinstance(m[key], str):
+                raise InputError(f"{where}: {key}", "must be the name of an image file")
+            images[key] = m.get(key)
+        calibration = cls._calibration(m.get("calibration"), pattern, where)
+        rng = None
+        if "depth_range_mm" in m:
+            rng = value_range(m["depth_range_mm"], f"{where}: depth_range_mm", True)
+            m["depth_range_mm"] = list(rng)
+        optics = Optics.parse(m["optics"], where) if "optics" in m else None  # lateral scale
+        return cls(files, optics, m, pattern, tuple(phases), tuple(orientations),
+                   images["flat"], images["dark"], calibration, rng)
+
+    @staticmethod
+    def _orientation(value: Any, where: str) -> str:
+        if value not in ORIENTATIONS:
+            raise InputError(where, f"must be one of {', '.join(ORIENTATIONS)}, got {value!r}")
+        return value
+
+    @classmethod
+    def _pattern(cls, raw: Any, where: str) -> StripePattern:
+        if not isinstance(raw, dict):
+            raise InputError(f"{where}: projector", "required for a structured-light "
+                                                    "acquisition: pattern, period_px, duty, "
+                                                    "orientation")
+        if raw.setdefault("pattern", "stripes") != "stripes":
+            raise InputError(f"{where}: projector.pattern",
+                             f'only "stripes" is supported, got {raw["pattern"]!r}')
+        if "period_px" not in raw:
+            raise InputError(f"{where}: projector.period_px", "missing")
+        period = raw["period_px"] = number(raw["period_px"], f"{where}: projector.period_px",
+                                           positive=True)
+        if period < 3.0:
+            raise InputError(f"{where}: projector.period_px",
+                             f"must be at least 3 px (a stripe, its gap and their edges), "
+                             f"got {period:g}")
+        duty = raw["duty"] = number(raw.get("duty", 0.5), f"{where}: projector.duty")
+        if not 0.0 < duty < 1.0:
+            raise InputError(f"{where}: projector.duty", f"must lie in (0, 1), got {duty:g}")
+        orientation = raw["orientation"] = cls._orientation(
+            raw.get("orientation", "vertical"), f"{where}: projector.orientation")
+        return StripePattern(period, duty, orientation)
+
+    @classmethod
+    def _calibration(cls, raw: Any, pattern: StripePattern,
+                     where: str) -> tuple[CalibrationFrame, ...]:
+        if not raw:
+            raise InputError(f"{where}: calibration",
+                             "missing: structured light turns blur into depth through frames "
+                             "of a flat target at 3 or more known depths (depth_mm)")
+        if not isinstance(raw, list):
+            raise InputError(f"{where}: calibration", "must be a list of frames")
+        out = []
+        for k, c in enumerate(raw):
+            at = f"{where}: calibration[{k}]"
+            if not isinstance(c, dict) or not isinstance(c.get("file"), str):
+                raise InputError(f"{at}.file", "missing or not a string")
+            if "depth_mm" not in c:
+                raise InputError(f"{at}.depth_mm", "missing")
+            c["depth_mm"] = number(c["depth_mm"], f"{at}.depth_mm", positive=True)
+            c["phase_px"] = number(c.get("phase_px", 0.0), f"{at}.phase_px")
+            c["orientation"] = cls._orientation(c.get("orientation", pattern.orientation),
+                                                f"{at}.orientation")
+            out.append(CalibrationFrame(c["file"], c["phase_px"], c["depth_mm"],
+                                        c["orientation"]))
+        depths = sorted({c.depth_mm for c in out})
+        if len(depths) < 3:
+            raise InputError(f"{where}: calibration",
+                             f"needs frames at 3 or more distinct depth_mm, got {len(depths)} "
+                             f"({', '.join(f'{d:g}' for d in depths)} mm)")
+        return tuple(out)
+
+
 KINDS: dict[str, type[Manifest]] = {
     ImageDistanceManifest.sweep_kind: ImageDistanceManifest,
     StageManifest.sweep_kind: StageManifest,
     SingleManifest.sweep_kind: SingleManifest,
+    StructuredManifest.sweep_kind: StructuredManifest,
 }
 
 
@@ -434,6 +609,8 @@ def _infer_kind(frames: list[Any]) -> str:
     first = frames[0] if frames and isinstance(frames[0], dict) else {}
     if "image_distance_mm" in first:
         return "image_distance"
+    if "phase_px" in first:
+        return "structured"
     if len(frames) == 1 and "stage_z" not in first:
         return "single"
     return "stage"
