@@ -46,9 +46,14 @@ def _sizes(value: str | None) -> list[tuple[int, int]] | None:
 @click.option("--mrf/--no-mrf", "with_mrf", default=True, show_default=True,
               help="Also benchmark the MRF method against the geometric one, and its "
                    "optimisers' energies (benchmarks/MRF.md, mrf.json, mrf_energy.png).")
+@click.option("--structured-light/--no-structured-light", "with_structured", default=True,
+              show_default=True,
+              help="Also time a 640×480 structured-light set on each backend against SciPy "
+                   "curve_fit per profile (the accuracy runs: python -m "
+                   "benchmarks.structured_light).")
 def bench(as_json: bool, sizes: str | None, repeats: int, quick: bool, names: str | None,
           threads: int | None, baseline_levels: int | None, budget: float, out: Path | None,
-          no_write: bool, with_mrf: bool) -> None:
+          no_write: bool, with_mrf: bool, with_structured: bool) -> None:
     """Benchmark the Δσ search of every backend against the plain OpenCV way, then the MRF
     method against the geometric method (``--quick``: one scene)."""
     from benchmarks import search as b
@@ -90,6 +95,17 @@ def bench(as_json: bool, sizes: str | None, repeats: int, quick: bool, names: st
                  else {"backends": tuple(chosen or BACKENDS)})
         report["mrf"] = bench_mrf(out_dir, write=not no_write, **scope)
         log(f"wrote {out_dir / 'MRF.md'}" if not no_write else "MRF benchmark done")
+    if with_structured:
+        from benchmarks.structured_light import speed
+        from kernels.backends import available_backends
+
+        usable = [n for n, d in available_backends().items()
+                  if isinstance(d, dict) and (chosen is None or n in chosen)]
+        log("structured light: one 640×480 set per backend against curve_fit per profile")
+        sl = report["structured_light"] = speed(usable, quick)
+        for n in usable:
+            log(f"structured light {n}: {sl[n]['wall_s']:.3f} s wall, {sl[n]['cpu_s']:.3f} s "
+                f"CPU, {sl[n]['curve_fit_over_this']:.0f}× faster than curve_fit")
     if as_json:
         click.echo(json.dumps(report, indent=2, default=float))
     else:
