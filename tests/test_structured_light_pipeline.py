@@ -165,6 +165,15 @@ def test_structured_light_on_a_focus_stack(capsys, small_dump, tmp_path):
     assert code == 2 and "--method" in err and "structured-light" in err, err
 
 
+def test_register_refuses_a_structured_store(capsys, structured_dump, tmp_path):
+    store = tmp_path / "s.zarr"
+    assert run_cli("ingest", "-q", structured_dump, store) == 0
+    code = run_cli("register", "-q", store)
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "structured-light acquisition is not registered" in err, err
+    assert "registered" not in zarr.open_group(store, mode="r")
+
+
 def test_simulate_refuses_a_short_period(capsys, tmp_path):
     code = run_cli("simulate", "--kind", "structured-light", "--out", tmp_path / "d",
                    "--period", "2", "--size", "64x48")

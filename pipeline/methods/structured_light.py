@@ -106,6 +106,10 @@ class StructuredLightMethod:
         if not isinstance(manifest, StructuredManifest) or manifest.pattern is None:
             raise InputError("--method", "structured-light needs a structured-light "
                                          f"acquisition, not a {manifest.sweep_kind!r} one")
+        if context.frames.basename != "frames":
+            raise InputError("depth.input", f"structured-light runs on the frames as taken, "
+                                            f"not on {context.frames.basename!r}: pass --set "
+                                            "depth.input=frames")
         section = config.structured_light
         params, pattern = section.params(), manifest.pattern
         store = str(context.frames.store.root)

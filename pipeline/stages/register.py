@@ -41,7 +41,8 @@ from pipeline.config import PipelineConfig
 from pipeline.errors import InputError
 from pipeline.methods.base import intensity_scale
 from pipeline.progress import Progress
-from pipeline.store.layout import OutputSpec, StagedOutputs, open_store
+from pipeline.store.layout import OutputSpec, StagedOutputs, open_store, stack_manifest
+from pipeline.store.manifest import StructuredManifest
 
 
 def run_register(store: str | Path, config: PipelineConfig, quiet: bool = False
@@ -49,6 +50,10 @@ def run_register(store: str | Path, config: PipelineConfig, quiet: bool = False
     """Estimate the transforms, warp and crop every frame, write ``registered``."""
     store = Path(store)
     group = open_store(store)
+    if isinstance(stack_manifest(group), StructuredManifest):
+        raise InputError(str(store), "a structured-light acquisition is not registered: its "
+                                     "stripes move between frames by design, and its flat, "
+                                     "dark and calibration frames share the frames' grid")
     frames = group["frames"]
     n, h, w = frames.shape
     params, separations = config.register.params(), config.register.separations
