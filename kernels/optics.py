@@ -24,6 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from kernels.geometric.reference import default_k
+
 
 class OpticsError(ValueError):
     """An optical parameter or range that no depth can be computed from.
@@ -255,3 +257,265 @@ def object_pixel_size_mm(pixel_size_mm: float, magnification: float = 1.0) -> fl
     """
     return _positive("optics.pixel_size_mm", pixel_size_mm) / _positive(
         "optics.magnification", magnification)
+
+
+# --- depth of field: planning focus settings (thesis 003, §2.2.1 Eq. 22-25, §3.1 Eq. 33) ----
+
+
+def circle_of_confusion_mm(coc_px: float | None, coc_um: float | None,
+                           pixel_size_mm: float | None) -> float:
+    """The acceptable blur-circle *diameter* on the sensor, in mm, from pixels or µm.
+
+    Exactly one of ``coc_px`` (needs ``pixel_size_mm``) and ``coc_um`` must be given.
+    """
+    if (coc_px is None) == (coc_um is None):
+        raise OpticsError("coc", "give the circle of confusion in pixels or in µm, not both")
+    if coc_um is not None:
+        return _positive("coc_um", coc_um) * 1e-3
+    if pixel_size_mm is None:
+        raise OpticsError("optics.pixel_size_mm", "needed to turn a CoC in pixels into mm")
+    return _positive("coc_px", coc_px) * _positive("optics.pixel_size_mm", pixel_size_mm)
+
+
+def lens_with_f_number(lens: ThinLens, f_number: float) -> ThinLens:
+    """The same lens stopped to ``F/N``: aperture diameter ``A = F/N`` (Eq. 18), ``r0 = A/2``."""
+    n = _positive("optics.f_number", f_number)
+    return ThinLens(lens.focal_length_mm, lens.focal_length_mm / (2.0 * n), lens.rho_px_per_mm)
+
+
+@dataclass(frozen=True)
+class DepthOfField:
+    """One focus setting and the depths it images with a blur circle no wider than the CoC."""
+
+    focus_distance_mm: float
+    image_distance_mm: float
+    near_mm: float
+    far_mm: float  # math.inf at or beyond the hyperfocal distance
+
+    def as_dict(self) -> dict[str, float | list[float | None]]:
+        """CONTRACT §6 form; an infinite far limit is written as ``null``."""
+        far = None if math.isinf(self.far_mm) else self.far_mm
+        return {"focus_distance_mm": self.focus_distance_mm,
+                "image_distance_mm": self.image_distance_mm, "dof_mm": [self.near_mm, far]}
+
+
+def _coc_ratio(lens: ThinLens, coc_mm: float) -> float:
+    """``k = c/A``: the CoC as a fraction of the aperture diameter; DOF needs ``k < 1``."""
+    k = _positive("coc", coc_mm) / (2.0 * lens.lens_radius_mm)
+    if k >= 1.0:
+        raise OpticsError("coc", f"{coc_mm} mm is not smaller than the aperture "
+                                 f"{2 * lens.lens_radius_mm} mm: every depth would be in focus")
+    return k
+
+
+def _depth_of_image_vergence(lens: ThinLens, y: float) -> float:
+    """Object distance with ``1/u = y`` (``math.inf`` for ``y <= 0``: beyond infinity)."""
+    return math.inf if y <= 0 else 1.0 / y
+
+
+def depth_of_field_at_image_distance(lens: ThinLens, v_mm: float, coc_mm: float) -> DepthOfField:
+    """The DOF of the sensor at image distance ``v``, exact for the thin lens of Eq. 14-15.
+
+    The blur-circle diameter of an object at ``u`` is ``b = A·|v·s − 1|`` with ``s = 1/F − 1/u``
+    and ``A = 2 r0`` (OPTICS.md, twice the radius ``r``). ``b ≤ c`` holds for
+    ``1/u ∈ [1/F − (1 + k)/v, 1/F − (1 − k)/v]`` with ``k = c/A``; with the focus distance
+    ``S`` (``1/S = 1/F − 1/v``) the limits are
+
+        u_near = F·S·A / (F·A + c·(S − F)),     u_far = F·S·A / (F·A − c·(S − F)),
+
+    and ``u_far`` is infinite from the hyperfocal distance ``S_hyp = F·(1 + A/c)`` on. The
+    thesis's Eq. 23-25 (in its sign convention ``s < 0``) are these with ``c`` replaced by
+    ``c·A/(A + c)``, i.e. with the blur measured against the sensor distance instead of the
+    image's: they agree to first order in ``c/A`` (``tests/test_depth_of_field.py``).
+    """
+    k = _coc_ratio(lens, coc_mm)
+    v = _positive("image_distance_mm", v_mm)
+    f = lens.focal_length_mm
+    if v <= f:
+        raise OpticsError("image_distance_mm", f"{v} mm is not beyond the focal length {f} mm")
+    return DepthOfField(
+        focus_distance_mm=float(lens.in_focus_depth(v)), image_distance_mm=v,
+        near_mm=_depth_of_image_vergence(lens, 1.0 / f - (1.0 - k) / v),
+        far_mm=_depth_of_image_vergence(lens, 1.0 / f - (1.0 + k) / v))
+
+
+def depth_of_field(lens: ThinLens, focus_distance_mm: float, coc_mm: float) -> DepthOfField:
+    """The DOF when focused at ``focus_distance_mm``
+    (see :func:`depth_of_field_at_image_distance`)."""
+    s = _positive("focus_distance_mm", focus_distance_mm)
+    if s <= lens.focal_length_mm:
+        raise OpticsError("focus_distance_mm",
+                          f"{s} mm is not beyond the focal length {lens.focal_length_mm} mm")
+    return depth_of_field_at_image_distance(lens, float(lens.in_focus_image_distance(s)), coc_mm)
+
+
+def hyperfocal_distance(lens: ThinLens, coc_mm: float) -> float:
+    """``S_hyp = F·(1 + A/c)``: focused there, the DOF reaches infinity (thesis Eq. 25: ``F·A/c``
+    in its approximation)."""
+    return lens.focal_length_mm * (1.0 + 1.0 / _coc_ratio(lens, coc_mm))
+
+
+@dataclass(frozen=True)
+class FocusPlan:
+    """Focus settings ordered near to far whose DOFs cover a depth range (thesis Eq. 33)."""
+
+    settings: tuple[DepthOfField, ...]
+    coc_mm: float
+    overlap: float
+
+    @property
+    def covers_mm(self) -> tuple[float, float]:
+        return self.settings[0].near_mm, self.settings[-1].far_mm
+
+    def as_dict(self) -> dict[str, object]:
+        """CONTRACT §6: ``{"settings": [...], "covers_mm": [near, far]}`` (far ``null`` = ∞)."""
+        near, far = self.covers_mm
+        return {"settings": [s.as_dict() for s in self.settings],
+                "covers_mm": [near, None if math.isinf(far) else far],
+                "coc_mm": self.coc_mm, "overlap": self.overlap}
+
+
+MAX_FOCUS_SETTINGS = 10_000
+
+
+def plan_focus_settings(lens: ThinLens, near_mm: float, far_mm: float, coc_mm: float,
+                        overlap: float = 0.0) -> FocusPlan:
+    """The fewest focus settings whose DOFs cover ``[near, far]`` (``far`` may be ``inf``).
+
+    The thesis's rule (§3.1, Fig. 3-1): the first DOF starts at ``near``, and each next DOF's near
+    limit meets the previous one's far limit; with ``overlap = f`` it starts a fraction ``f`` of
+    the previous DOF's depth before that far limit. A setting whose near limit is ``u_n`` has
+    ``v = (1 − k)/(1/F − 1/u_n)``. Starting each DOF as far as the previous one allows is
+    optimal: the DOF's ends both grow with ``v``, so no other chain reaches further with as many
+    settings. Without overlap, ``1/F − 1/u`` is ``(1 ± k)/v`` at the limits, so every DOF spans
+    the same ``log((1 + k)/(1 − k))`` in ``log(1/F − 1/u)`` and the count has a closed form
+    (the tests check against it).
+    """
+    near = _positive("near_mm", near_mm)
+    far = float(far_mm)
+    if not far > near:
+        raise OpticsError("far_mm", f"must be greater than near ({near} mm), got {far_mm!r}")
+    if near <= lens.focal_length_mm:
+        raise OpticsError("near_mm", f"{near} mm is not beyond the focal length "
+                                     f"{lens.focal_length_mm} mm")
+    if not 0.0 <= overlap < 1.0:
+        raise OpticsError("overlap", f"must be in [0, 1), got {overlap!r}")
+    k = _coc_ratio(lens, coc_mm)
+    inv_f = 1.0 / lens.focal_length_mm
+    settings: list[DepthOfField] = []
+    start = near
+    while True:
+        v = (1.0 - k) / (inv_f - 1.0 / start)
+        dof = depth_of_field_at_image_distance(lens, v, coc_mm)
+        # the computed near limit equals ``start`` up to rounding; keep the chain exact
+        dof = DepthOfField(dof.focus_distance_mm, dof.image_distance_mm, start, dof.far_mm)
+        settings.append(dof)
+        if dof.far_mm >= far:
+            return FocusPlan(tuple(settings), coc_mm, overlap)
+        if len(settings) >= MAX_FOCUS_SETTINGS:
+            raise OpticsError("coc", f"more than {MAX_FOCUS_SETTINGS} settings would be needed")
+        start = dof.far_mm - overlap * (dof.far_mm - dof.near_mm)
+
+
+# --- planning a DFD sweep for the geometric method (seed 000, §3-4) -------------------------
+
+
+@dataclass(frozen=True)
+class DfdSweepPlan:
+    """One image-distance sweep over a depth range, with the pair offset ``K`` of §3.
+
+    ``neighbour_blur_px``: the largest σ a frame gives a point focused in the next frame.
+    ``range_blur_px``: σ of a point at one end of the range in the frame focused at the other
+    (the largest blur of the sweep, what the blur bank must reach). ``blur_difference_px``: the
+    smallest, over the K-pairs, of the pair's Δσ span ``β − α`` over the range (Eq. 30-37).
+    """
+
+    depth_range_mm: tuple[float, float]
+    image_distance_mm: tuple[float, ...]
+    k: int
+    neighbour_blur_px: float
+    range_blur_px: float
+    blur_difference_px: float
+    enough_blur_difference: bool
+
+    @property
+    def frames(self) -> int:
+        return len(self.image_distance_mm)
+
+    @property
+    def step_mm(self) -> float:
+        """Mean image-distance step between neighbouring frames (the steps are even in 1/v)."""
+        v = self.image_distance_mm
+        return abs(v[-1] - v[0]) / max(len(v) - 1, 1)
+
+    def as_dict(self) -> dict[str, object]:
+        return {"depth_range_mm": list(self.depth_range_mm), "frames": self.frames, "k": self.k,
+                "step_mm": self.step_mm, "image_distance_mm": list(self.image_distance_mm),
+                "neighbour_blur_px": self.neighbour_blur_px,
+                "range_blur_px": self.range_blur_px,
+                "blur_difference_px": self.blur_difference_px,
+                "enough_blur_difference": self.enough_blur_difference}
+
+
+def _sweep_over(lens: ThinLens, lo: float, hi: float, frames: int) -> ImageDistanceSweep:
+    """``frames`` settings focused from ``lo`` to ``hi``, evenly in ``1/v`` (as simulated)."""
+    s = np.linspace(float(lens.vergence(lo)), float(lens.vergence(hi)), frames)
+    return ImageDistanceSweep(lens, tuple(float(x) for x in 1.0 / s))
+
+
+def plan_dfd_sweeps(lens: ThinLens, depth_range_mm: tuple[float, float],
+                    max_range_blur_px: float = 8.0, neighbour_blur_px: float = 0.7,
+                    min_blur_difference_px: float = 4.0) -> tuple[DfdSweepPlan, ...]:
+    """Sweeps (fewest first) whose frames, step and ``K`` suit the geometric method.
+
+    - **Range.** Blur is linear in the vergence ``s = 1/F − 1/D`` (Eq. 15), so a range whose
+      end-to-end blur exceeds ``max_range_blur_px`` is split into sub-ranges of equal vergence
+      span, one sweep each; their depth maps are fused afterwards (``kernels.depth_fusion``).
+    - **Step and frames.** Frames focus from the near to the far end of the (sub-)range, evenly
+      in ``1/v``; the fewest frames whose neighbour blur is at most ``neighbour_blur_px``.
+    - **K.** §4: the blur difference of pairs ``(i, i + K)`` grows with ``K`` and a small ``K``
+      cannot guarantee accuracy; the paper's advice is ``K`` at 30-40 % of ``N``
+      (:func:`kernels.geometric.reference.default_k`). ``K`` starts there and grows until every
+      pair's Δσ span over the range, ``β − α``, reaches ``min_blur_difference_px`` (a search
+      that resolves Δσ to ``δ`` px tells ``(β − α)/δ`` depths apart). Where even ``K = N − 1``
+      falls short, the range is too shallow for this aperture: ``enough_blur_difference`` is
+      False.
+    """
+    lo, hi = (float(x) for x in depth_range_mm)
+    if not 0 < lo < hi:
+        raise OpticsError("depth_range_mm", f"needs 0 < near < far, got {list(depth_range_mm)}")
+    for name, value in (("max_range_blur_px", max_range_blur_px),
+                        ("neighbour_blur_px", neighbour_blur_px),
+                        ("min_blur_difference_px", min_blur_difference_px)):
+        _positive(name, value)
+    if lo <= lens.focal_length_mm:
+        raise OpticsError("depth_range_mm", f"{lo} mm is not beyond the focal length")
+    whole = _sweep_over(lens, lo, hi, 2)
+    range_blur = float(abs(whole.sigma(hi, 0)))
+    pieces = max(1, math.ceil(range_blur / max_range_blur_px - 1e-9))
+    s_edges = np.linspace(float(lens.vergence(lo)), float(lens.vergence(hi)), pieces + 1)
+    d_edges = [float(1.0 / (1.0 / lens.focal_length_mm - s)) for s in s_edges]
+    d_edges[0], d_edges[-1] = lo, hi
+    plans = []
+    for a, b in zip(d_edges[:-1], d_edges[1:], strict=True):
+        frames = 2
+        while True:
+            sweep = _sweep_over(lens, a, b, frames)
+            focus = sweep.focus_depths()
+            blur = max(abs(float(sweep.sigma(focus[i], i + 1))) for i in range(frames - 1))
+            if blur <= neighbour_blur_px or frames >= 1000:
+                break
+            frames += 1
+        k, difference = default_k(frames), 0.0
+        while True:
+            intervals = [sweep.search_interval(i, i + k, (a, b)) for i in range(frames - k)]
+            difference = min(beta - alpha for alpha, beta in intervals)
+            if difference >= min_blur_difference_px or k == frames - 1:
+                break
+            k += 1
+        plans.append(DfdSweepPlan(
+            depth_range_mm=(a, b), image_distance_mm=sweep.image_distance_mm, k=k,
+            neighbour_blur_px=blur, range_blur_px=float(abs(sweep.sigma(b, 0))),
+            blur_difference_px=float(difference),
+            enough_blur_difference=bool(difference >= min_blur_difference_px)))
+    return tuple(plans)
