@@ -290,12 +290,14 @@ class DepthOfField:
     focus_distance_mm: float
     image_distance_mm: float
     near_mm: float
-    far_mm: float  # math.inf at or beyond the hyperfocal distance
+    far_mm: float  # math.inf when focused at or beyond the hyperfocal distance
+    # ``focus_distance_mm`` is math.inf for a lens focused at infinity (``v = F``)
 
     def as_dict(self) -> dict[str, float | list[float | None]]:
         """CONTRACT §6 form; an infinite far limit is written as ``null``."""
         far = None if math.isinf(self.far_mm) else self.far_mm
-        return {"focus_distance_mm": self.focus_distance_mm,
+        focus = None if math.isinf(self.focus_distance_mm) else self.focus_distance_mm
+        return {"focus_distance_mm": focus,
                 "image_distance_mm": self.image_distance_mm, "dof_mm": [self.near_mm, far]}
 
 
@@ -331,10 +333,11 @@ def depth_of_field_at_image_distance(lens: ThinLens, v_mm: float, coc_mm: float)
     k = _coc_ratio(lens, coc_mm)
     v = _positive("image_distance_mm", v_mm)
     f = lens.focal_length_mm
-    if v <= f:
-        raise OpticsError("image_distance_mm", f"{v} mm is not beyond the focal length {f} mm")
+    if v < f:
+        raise OpticsError("image_distance_mm", f"{v} mm is short of the focal length {f} mm")
     return DepthOfField(
-        focus_distance_mm=float(lens.in_focus_depth(v)), image_distance_mm=v,
+        focus_distance_mm=math.inf if v == f else float(lens.in_focus_depth(v)),
+        image_distance_mm=v,
         near_mm=_depth_of_image_vergence(lens, 1.0 / f - (1.0 - k) / v),
         far_mm=_depth_of_image_vergence(lens, 1.0 / f - (1.0 + k) / v))
 
@@ -405,10 +408,13 @@ def plan_focus_settings(lens: ThinLens, near_mm: float, far_mm: float, coc_mm: f
     settings: list[DepthOfField] = []
     start = near
     while True:
-        v = (1.0 - k) / (inv_f - 1.0 / start)
-        dof = depth_of_field_at_image_distance(lens, v, coc_mm)
-        # the computed near limit equals ``start`` up to rounding; keep the chain exact
-        dof = DepthOfField(dof.focus_distance_mm, dof.image_distance_mm, start, dof.far_mm)
+        if start >= lens.focal_length_mm / k:  # focused at infinity, the DOF starts at F/k
+            dof = depth_of_field_at_image_distance(lens, lens.focal_length_mm, coc_mm)
+        else:
+            v = (1.0 - k) / (inv_f - 1.0 / start)
+            dof = depth_of_field_at_image_distance(lens, v, coc_mm)
+            # the computed near limit equals ``start`` up to rounding; keep the chain exact
+            dof = DepthOfField(dof.focus_distance_mm, dof.image_distance_mm, start, dof.far_mm)
         settings.append(dof)
         if dof.far_mm >= far:
             return FocusPlan(tuple(settings), coc_mm, overlap)
@@ -519,3 +525,25 @@ def plan_dfd_sweeps(lens: ThinLens, depth_range_mm: tuple[float, float],
             blur_difference_px=float(difference),
             enough_blur_difference=bool(difference >= min_blur_difference_px)))
     return tuple(plans)
+
+
+# --- three-view stereo: triangulation (thesis 003, Eq. 13-14; CONTRACT §6) ------------------
+
+
+def depth_from_disparity(disparity_px: ArrayLike, focal_length_px: float,
+                         baseline_mm: float) -> NDArray[np.float64]:
+    """``Z = f·B/d`` in mm for rectified views ``B`` apart (the thesis's Eq. 14 for parallel
+    cameras, whose convergence distance is infinite); NaN where ``d ≤ 0`` or not finite."""
+    f = _positive("stereo.focal_length_px", focal_length_px)
+    b = _positive("stereo.baseline_mm", baseline_mm)
+    d = np.asarray(disparity_px, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(d > 0, f * b / d, np.nan)
+
+
+def disparity_from_depth(depth_mm: ArrayLike, focal_length_px: float,
+                         baseline_mm: float) -> NDArray[np.float64]:
+    """``d = f·B/Z`` in px between neighbouring views."""
+    f = _positive("stereo.focal_length_px", focal_length_px)
+    b = _positive("stereo.baseline_mm", baseline_mm)
+    return f * b / np.asarray(depth_mm, dtype=np.float64)

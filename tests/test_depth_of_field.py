@@ -112,8 +112,8 @@ def test_plan_json_form():
     d = plan_focus_settings(CAMERA, 500.0, math.inf, 0.0118).as_dict()
     assert set(d["settings"][0]) == {"focus_distance_mm", "image_distance_mm", "dof_mm"}
     assert d["covers_mm"][1] is None and d["settings"][-1]["dof_mm"][1] is None
-    assert [s["focus_distance_mm"] for s in d["settings"]] == sorted(
-        s["focus_distance_mm"] for s in d["settings"])
+    focus = [s["focus_distance_mm"] or math.inf for s in d["settings"]]
+    assert focus == sorted(focus)
 
 
 @pytest.mark.parametrize("kwargs,field", [
@@ -177,3 +177,23 @@ def test_dfd_sweep_plan_against_sampled_blur(depth_range):
 def test_a_shallow_range_is_reported_short_of_blur_difference():
     (plan,) = plan_dfd_sweeps(MACRO, (39.995, 40.005))
     assert not plan.enough_blur_difference and plan.k == plan.frames - 1
+
+
+def test_a_chain_past_f_over_k_ends_focused_at_infinity():
+    """Near limits beyond ``F/k`` need no finite focus: ``v = F`` images ``[F/k, ∞)``."""
+    c, f = 0.0118, CAMERA.focal_length_mm
+    k = c / (2 * CAMERA.lens_radius_mm)
+    # a first setting whose far limit is finite but beyond F/k: (1 + k)F < v < (1 + k)F/(1 − k)
+    v1 = (1 + k) * f * (1 + k / 2)
+    near = 1 / (1 / f - (1 - k) / v1)
+    plan = plan_focus_settings(CAMERA, near, math.inf, c)
+    assert len(plan.settings) == 2
+    first, last = plan.settings
+    assert f / k <= first.far_mm < math.inf
+    assert math.isinf(last.far_mm) and math.isinf(last.focus_distance_mm)
+    assert last.image_distance_mm == f and last.near_mm == pytest.approx(f / k)
+    assert last.as_dict()["focus_distance_mm"] is None
+    depths = np.geomspace(near, 1e9, 5001)
+    blur = np.stack([blur_diameter_mm(CAMERA, depths, s.image_distance_mm)
+                     for s in plan.settings])
+    assert np.all(blur.min(axis=0) <= c * (1 + 1e-9))
