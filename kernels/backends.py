@@ -35,6 +35,16 @@ OPERATIONS: dict[str, dict[str, str]] = {
         "taichi": "kernels.mrf.taichi:solve",
         "opencl": "kernels.mrf.opencl:solve",
     },
+    "stereo_cost_volume": {
+        "numpy": "kernels.stereo.reference:cost_volume",
+        "taichi": "kernels.stereo.taichi:cost_volume",
+        "opencl": "kernels.stereo.opencl:cost_volume",
+    },
+    "stereo_match": {
+        "numpy": "kernels.stereo.reference:match",
+        "taichi": "kernels.stereo.taichi:match",
+        "opencl": "kernels.stereo.opencl:match",
+    },
 }
 
 # What ``auto`` resolves to, fastest first (measured by ``dfd bench``, benchmarks/RESULTS.md).

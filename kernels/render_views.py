@@ -65,7 +65,7 @@ def _trace(layers: Sequence[Layer], shape: tuple[int, int], sign: int, dx: float
     h, w = shape
     y, x = np.mgrid[0:h, 0:w].astype(np.float64)
     y += dy
-    xv = x + dx + sign * shift  # undo the zero-disparity shift of the side views
+    xv = x + dx - sign * shift  # where the unshifted view sees what the shifted one shows
     best_d = np.full(shape, -np.inf)
     value = np.zeros(shape, np.float32)
     for layer in layers:

@@ -25,6 +25,7 @@ from kernels.runtime import opencl_context, opencl_program
 from kernels.stereo.reference import (
     COST_MAX,
     LEVELS,
+    WINNER_ARRAYS,
     StereoMatch,
     StereoParams,
     check_views,
@@ -170,8 +171,7 @@ def match(left: np.ndarray, center: np.ndarray, right: np.ndarray,
                     queue, (_round_up(n, PATH_LS),), (PATH_LS,), cost, center_buf, total,
                     *(np.int32(v) for v in (h, w, dy, dx, n, params.p1, params.p2,
                                             params.p2_edge)))
-        names = ("best", "s_best", "s_prev", "s_next", "s_second", "view_left", "view_right")
-        outs = {k: _scratch(ctx, k, h * w * 4) for k in names}
+        outs = {k: _scratch(ctx, k, h * w * 4) for k in WINNER_ARRAYS}
         kpad = max(abs(d_min), abs(d_min + label_stride(labels) - 1)) + 16
         keys = [_scratch(ctx, f"keys_{side}", h * (w + 2 * kpad) * 4) for side in "lr"]
         _kernel(program, "winners")(queue, (_round_up(h, PATH_LS),), (PATH_LS,), total,

@@ -33,9 +33,10 @@ The integer part (what every backend computes, bit for bit):
    label ``i`` that minimises ``S(x' + d_i, i)``, for a left-view pixel ``x''`` the one that
    minimises ``S(x'' − d_i, i)``.
 
-The float post-steps (:func:`refine`), shared by every backend: sub-pixel refinement (a parabola
-through the three ``S`` around the winner), the left-right consistency check (a winner is
-consistent if the left or the right view sees it back within ``lr_tolerance`` labels), the
+The float post-steps (:func:`refine`), shared by every backend: sub-pixel refinement (an
+equiangular fit to the three ``S`` around the winner), the left-right consistency check (a
+winner is consistent if the left or the right view sees it back within ``lr_tolerance``
+labels), the
 confidence ``(1 − S_best/S_second)`` where consistent and 0 elsewhere, and DERS's final 3×3
 median (its step f).
 
@@ -230,10 +231,10 @@ def aggregate(cost: NDArray[np.int16], center: IntArray, params: StereoParams) -
 class StereoMatch:
     """The integer winners of the aggregated costs ``S`` (module docstring, step 4).
 
-    ``s_prev``/``s_next`` are ``S`` at ``best ∓ 1`` (at ``best`` itself on the range's ends);
-    ``s_second`` the least ``S`` two or more labels from ``best`` (``s_best`` if there is none);
-    ``view_left``/``view_right`` the winners seen from the side views (−1 where no label maps
-    into the image).
+    ``s_best`` is the least ``S``, ``s_prev``/``s_next`` are ``S`` at ``best ∓ 1`` (at ``best``
+    itself on the range's ends), ``s_second`` the least ``S`` two or more labels from ``best``
+    (``s_best`` if there is none); ``view_left``/``view_right`` the winners seen from the side
+    views (−1 where no label maps into the image).
     """
 
     d_min: int
@@ -247,18 +248,21 @@ class StereoMatch:
     view_right: IntArray
 
     def arrays(self) -> dict[str, IntArray]:
-        return {k: getattr(self, k) for k in ("best", "s_best", "s_prev", "s_next", "s_second",
-                                                "view_left", "view_right")}
+        return {k: getattr(self, k) for k in WINNER_ARRAYS}
+
+
+WINNER_ARRAYS = ("best", "s_best", "s_prev", "s_next", "s_second", "view_left", "view_right")
 
 
 def winners(total: IntArray, d_min: int) -> StereoMatch:
     """Step 4 of the module docstring on an aggregated volume ``S`` ``(H, W, D)``."""
     h, w, n = total.shape
     best = np.argmin(total, axis=2).astype(np.int32)
-    take = lambda k: np.take_along_axis(total, k[..., None], 2)[..., 0]  # noqa: E731
-    s_best = take(best)
-    s_prev = take(np.maximum(best - 1, 0))
-    s_next = take(np.minimum(best + 1, n - 1))
+
+    def take(vol: NDArray, k: IntArray) -> IntArray:
+        return np.take_along_axis(vol, k[..., None], 2)[..., 0].astype(np.int32)
+
+    s_best = take(total, best)
     labels = np.arange(n)
     far = np.abs(labels[None, None] - best[..., None]) >= 2
     big = np.iinfo(np.int32).max
@@ -274,7 +278,8 @@ def winners(total: IntArray, d_min: int) -> StereoMatch:
         win = np.argmin(vals, axis=2).astype(np.int32)
         return np.where(inside.any(axis=1)[None], win, -1).astype(np.int32)
 
-    return StereoMatch(int(d_min), n, best, s_best, s_prev, s_next, s_second,
+    return StereoMatch(int(d_min), n, best, s_best, s_prev=take(total, np.maximum(best - 1, 0)),
+                       s_next=take(total, np.minimum(best + 1, n - 1)), s_second=s_second,
                        view_left=seen_from(-1), view_right=seen_from(+1))
 
 
@@ -294,11 +299,14 @@ class StereoResult:
 
 
 def subpixel_offset(m: StereoMatch, method: str) -> NDArray[np.float64]:
-    """Offset in ``[−½, ½]`` of the minimum of ``S`` from the winning label.
+    """Offset in ``[−½, ½]`` of the minimum of ``S`` from the winning label, from
+    ``S(best − 1), S(best), S(best + 1)``.
 
-    ``parabola``: the vertex through ``S(best − 1), S(best), S(best + 1)``; ``equiangular``:
-    the crossing of two lines of equal and opposite slope (suits costs of absolute
-    differences, whose minima are V-shaped). 0 on the range's ends.
+    ``equiangular``: the crossing of two lines of equal and opposite slope, which suits costs of
+    absolute differences (V-shaped near their minimum); ``parabola``: the vertex of the parabola
+    through the three. ``S`` rather than the raw costs: on noisy views the raw costs' minima
+    scatter, while ``S`` carries a small bias towards whole labels (pixel locking, up to about
+    0.15 px; ``tests/test_stereo_reference.py``). 0 on the range's ends.
     """
     a, b, c = (x.astype(np.float64) for x in (m.s_prev, m.s_best, m.s_next))
     inner = (m.best > 0) & (m.best < m.labels - 1)

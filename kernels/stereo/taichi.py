@@ -23,6 +23,7 @@ from kernels.stereo.reference import (
     COST_MAX,
     RECIP_ONE,
     RECIP_SHIFT,
+    WINNER_ARRAYS,
     StereoMatch,
     StereoParams,
     check_views,
@@ -293,12 +294,11 @@ def match(left: np.ndarray, center: np.ndarray, right: np.ndarray,
                          dy, dx, path_lines(h, w, (dy, dx)), params.p1, params.p2,
                          params.p2_edge)
         kpad = max(abs(d_min), abs(d_min + labels - 1)) + 1
-        out = _scratch(ti, "winners", (7, h, w))
+        out = _scratch(ti, "winners", (len(WINNER_ARRAYS), h, w))
         winners(total, d_min, kpad, _scratch(ti, "keys", (2, h, w + 2 * kpad)), out)
         maps = out.to_numpy()
-    names = ("best", "s_best", "s_prev", "s_next", "s_second", "view_left", "view_right")
-    return StereoMatch(d_min, labels,
-                       **{k: np.ascontiguousarray(maps[n]) for n, k in enumerate(names)})
+    return StereoMatch(d_min, labels, **{k: np.ascontiguousarray(maps[n])
+                                         for n, k in enumerate(WINNER_ARRAYS)})
 
 
 def describe(device: str | None = None, threads: int | None = None) -> dict[str, Any]:
