@@ -84,7 +84,7 @@ class ConfidenceFusionParams:
     """The confidence fusion's parameters (defaults chosen on a tuning scene, DOF_FUSION.md)."""
 
     focus_measure: str = "variance"
-    focus_sigma: float = 2.0
+    focus_sigma: float = 4.0  # px: about 1/150 of the image width (chosen at 640 × 480)
     focus_power: float = 8.0
     agreement: float = 0.1
     void_window: int = 5
