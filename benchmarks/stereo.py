@@ -35,7 +35,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from kernels import get_backend
+from kernels import BackendSpec, get_backend
 from kernels.depth_fusion import (
     ConfidenceFusionParams,
     DfeetParams,
@@ -163,7 +163,7 @@ def stereo_section(backends: list[str], repeats: int) -> list[str]:
         for name in backends:
             res, wall, cpu = timed(functools.partial(
                 stereo_disparity, left, center, right, d_range, params,
-                matcher=get_backend(name).stereo_match), repeats)
+                matcher=get_backend(BackendSpec(name)).stereo_match), repeats)
             results[f"ours ({name})"] = res.disparity
             times.setdefault(f"ours ({name})", []).append((wall, cpu))
         for method, disp in results.items():
@@ -203,7 +203,7 @@ def fusion_section(backend: str) -> list[str]:
     focus = [s.focus_distance_mm for s in plan.settings]
     d_range = disparity_range()
     params = StereoParams()
-    matcher = get_backend(backend).stereo_match
+    matcher = get_backend(BackendSpec(backend)).stereo_match
     lines = ["# Fusion of per-depth-of-field depth maps (thesis 003)", "", machine(), "",
              f"{len(SCENES)} scenes at f/2, three focus groups from `plan_focus_settings` "
              f"(0.5-4 m, CoC {COC_PX:g} px = {COC_PX * PIXEL_MM * 1000:g} µm):", ""]
@@ -262,7 +262,7 @@ def main() -> None:
     backends = []
     for name in args.backends.split(","):
         try:
-            get_backend(name).describe()
+            get_backend(BackendSpec(name)).describe()
             backends.append(name)
         except (BackendUnavailable, ImportError) as e:
             print(f"skipping {name}: {e}", flush=True)

@@ -8,7 +8,7 @@ a tolerance. Sizes are prime-ish and label counts are not multiples of the 16-la
 import numpy as np
 import pytest
 
-from kernels import get_backend
+from kernels import BackendSpec, get_backend
 from kernels.runtime import BackendUnavailable
 from kernels.stereo import reference as st
 
@@ -18,7 +18,7 @@ FAST = ("taichi", "opencl")
 @pytest.fixture(params=FAST)
 def backend(request):
     try:
-        b = get_backend(request.param)
+        b = get_backend(BackendSpec(request.param))
         v = np.zeros((3, 4), np.int32)
         b.stereo_match(v, v, v, (0, 1), st.StereoParams())
     except (BackendUnavailable, ImportError) as e:
@@ -93,5 +93,5 @@ def test_a_gpu_that_is_missing_is_an_error_not_a_fallback(backend):
         device = "cuda"
     v = np.zeros((3, 4), np.int32)
     with pytest.raises(BackendUnavailable):
-        get_backend(backend.name, device=device).stereo_match(v, v, v, (0, 1),
-                                                              st.StereoParams())
+        get_backend(BackendSpec(backend.name, device)).stereo_match(v, v, v, (0, 1),
+                                                                    st.StereoParams())

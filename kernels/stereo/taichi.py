@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from kernels.runtime import BackendUnavailable, init_taichi, taichi_info, taichi_lock
+from kernels.runtime import start_taichi, taichi_info, taichi_lock
 from kernels.stereo.reference import (
     COST_MAX,
     RECIP_ONE,
@@ -32,26 +32,6 @@ from kernels.stereo.reference import (
 
 BIG = 1 << 28  # larger than any path cost, small enough that BIG + P1 cannot overflow
 COLS = 8  # columns per iteration of the vertical paths
-
-
-def _arch(device: str | None) -> list[str]:
-    if device in (None, "cpu"):
-        return ["cpu"]
-    if device == "gpu":
-        return ["cuda", "vulkan"]
-    if device in ("cuda", "vulkan"):
-        return [device]
-    raise BackendUnavailable(f"taichi device must be cpu, cuda, vulkan or gpu, got {device!r}")
-
-
-def _start(device: str | None, threads: int | None) -> Any:
-    errors = []
-    for arch in _arch(device):
-        try:
-            return init_taichi(arch, threads)
-        except BackendUnavailable as e:
-            errors.append(str(e))
-    raise BackendUnavailable("; ".join(errors))
 
 
 @functools.cache
@@ -266,7 +246,7 @@ def cost_volume(left: np.ndarray, center: np.ndarray, right: np.ndarray,
                 disparity_range: tuple[int, int], params: StereoParams, *,
                 device: str | None = None, threads: int | None = None) -> np.ndarray:
     """:func:`kernels.stereo.reference.cost_volume` on Taichi."""
-    ti = _start(device, threads)
+    ti = start_taichi(device, threads)
     with taichi_lock():
         cost, _ = _cost(ti, left, center, right, disparity_range, params)
         return cost.to_numpy()
@@ -276,7 +256,7 @@ def match(left: np.ndarray, center: np.ndarray, right: np.ndarray,
           disparity_range: tuple[int, int], params: StereoParams, *,
           device: str | None = None, threads: int | None = None) -> StereoMatch:
     """:func:`kernels.stereo.reference.match` on Taichi."""
-    ti = _start(device, threads)
+    ti = start_taichi(device, threads)
     with taichi_lock():
         *_, sgm_path, sgm_vertical, winners = _kernels()
         cost, cen = _cost(ti, left, center, right, disparity_range, params)
@@ -302,6 +282,6 @@ def match(left: np.ndarray, center: np.ndarray, right: np.ndarray,
 
 
 def describe(device: str | None = None, threads: int | None = None) -> dict[str, Any]:
-    ti = _start(device, threads)
+    ti = start_taichi(device, threads)
     return {"backend": "taichi", "device": taichi_info().get("arch"),
             "threads": threads, "versions": {"taichi": ".".join(map(str, ti.__version__))}}
