@@ -20,8 +20,10 @@ from pipeline.cli.demo import demo
 from pipeline.cli.depth import depth
 from pipeline.cli.evaluate import evaluate
 from pipeline.cli.export import export
+from pipeline.cli.fuse import fuse
 from pipeline.cli.ingest import ingest
 from pipeline.cli.mesh import mesh
+from pipeline.cli.plan import plan
 from pipeline.cli.register import register
 from pipeline.cli.simulate import simulate
 from pipeline.errors import InputError
@@ -34,7 +36,7 @@ def cli() -> None:
 
 
 for command in (ingest, depth, export, simulate, evaluate, demo, mesh, register, aif, backends,
-                bench):
+                bench, plan, fuse):
     cli.add_command(command)
 
 

@@ -12,13 +12,16 @@ from pipeline.cli.options import cli_config, config_options
 @click.command()
 @click.argument("store", type=click.Path(path_type=Path))
 @click.option("--method", default=None,
-              help="geometric | dff | mrf (default: geometric if calibrated, else dff).")
+              help="geometric | dff | mrf | stereo (default: geometric if calibrated, dff if "
+                   "not, stereo for views).")
 @click.option("--k", "k", type=int, default=None, help="K-pair step (default round(0.35 N)).")
 @click.option("--backend", default=None, help="numpy | taichi | opencl (or DFD_BACKEND).")
 @click.option("--depth-range", nargs=2, type=float, default=None,
               help="Working range MIN MAX (overrides the manifest).")
 @click.option("--blur-slope", type=float, default=None,
               help="Stage sweeps: px of blur per z-unit.")
+@click.option("--disparity-range", nargs=2, type=int, default=None,
+              help="Stereo: disparity labels MIN MAX (px; overrides the manifest).")
 @click.option("--threads", type=int, default=None, help="CPU threads per kernel call.")
 @click.option("--device", default=None,
               help="Backend device: taichi cpu|cuda|vulkan; opencl cpu|gpu|P:D|name.")
@@ -40,7 +43,8 @@ from pipeline.cli.options import cli_config, config_options
 @click.option("-q", "--quiet", is_flag=True)
 def depth(store: Path, method: str | None, k: int | None, backend: str | None,
           config_file: str | None, depth_range: tuple[float, float] | None,
-          blur_slope: float | None, threads: int | None, device: str | None,
+          blur_slope: float | None, disparity_range: tuple[int, int] | None,
+          threads: int | None, device: str | None,
           scheduler: str | None, workers: int | None, local_cluster: int | None,
           address: str | None, scheduler_file: str | None, resume: bool,
           mrf_optimizer: str | None, smoothness: float | None, levels: int | None,
@@ -54,6 +58,7 @@ def depth(store: Path, method: str | None, k: int | None, backend: str | None,
         ("depth", "backend", "--backend", backend),
         ("depth", "depth_range", "--depth-range", depth_range),
         ("depth", "blur_slope", "--blur-slope", blur_slope),
+        ("stereo", "disparity_range", "--disparity-range", disparity_range),
         ("depth", "threads", "--threads", threads), ("depth", "device", "--device", device),
         ("schedule", "scheduler", "--scheduler", scheduler),
         ("schedule", "workers", "--workers", workers),

@@ -1,4 +1,8 @@
-"""``dfd simulate --out DUMP``: a rendered acquisition dump with its ground truth."""
+"""``dfd simulate --out DUMP``: a rendered acquisition dump with its ground truth.
+
+``--kind stack`` (default) renders a focus sweep; ``--kind views`` three views of a deep scene
+for several focus groups (CONTRACT §6, :mod:`pipeline.simulate.views`).
+"""
 
 from __future__ import annotations
 
@@ -12,15 +16,19 @@ from pipeline.errors import InputError
 
 @click.command()
 @click.option("--out", type=click.Path(path_type=Path), required=True)
+@click.option("--kind", type=click.Choice(["stack", "views"]), default="stack",
+              show_default=True, help="A focus sweep, or three views per focus group.")
 @click.option("--scene", default="gradient", show_default=True,
               help="gradient | staircase | dome | waves | flat")
 @click.option("--texture", default="gravel", show_default=True,
-              help="A scikit-image sample name or an image file.")
+              help="A scikit-image sample name or an image file (views: a comma-separated "
+                   "list for wall, floor and objects; default a set of five).")
 @click.option("--size", default="640x480", show_default=True, help="WIDTHxHEIGHT")
 @click.option("--frames", type=int, default=13, show_default=True)
 @click.option("--sweep", default="image_distance", show_default=True,
               help="image_distance | stage")
-@click.option("--optics", default="demo", show_default=True, help="Optics preset or TOML file.")
+@click.option("--optics", default=None,
+              help="Optics preset or TOML file [default: demo; views: deep-scene].")
 @click.option("--depth-range", nargs=2, type=float, default=None)
 @click.option("--blur-slope", type=float, default=0.5, show_default=True,
               help="Stage sweeps: px of blur per z-unit.")
@@ -40,21 +48,43 @@ from pipeline.errors import InputError
 @click.option("--dtype", default="uint16", show_default=True)
 @click.option("--color", is_flag=True, help="Render RGB frames.")
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--baseline", type=float, default=None,
+              help="Views: mm between neighbouring views [default: the preset's].")
+@click.option("--coc-px", type=float, default=4.0, show_default=True,
+              help="Views: circle of confusion the focus groups are planned for (px).")
+@click.option("--focus", "focus_mm", type=float, multiple=True,
+              help="Views: focus distance of a group (mm; repeat; default: planned).")
+@click.option("--zero-disparity", type=float, default=0.0, show_default=True,
+              help="Views: disparity (px) that the side views are shifted to cancel.")
 @click.option("--mosaic", type=int, default=1, show_default=True,
               help="Render N times smaller and mirror-tile N×N (large test stacks).")
 @click.option("--overwrite", is_flag=True)
 @click.option("-q", "--quiet", is_flag=True)
-def simulate(out: Path, size: str, depth_range: tuple[float, float] | None, overwrite: bool,
-             quiet: bool, **kw: Any) -> None:
+def simulate(out: Path, kind: str, size: str, depth_range: tuple[float, float] | None,
+             optics: str | None, baseline: float | None, coc_px: float,
+             focus_mm: tuple[float, ...], zero_disparity: float, overwrite: bool, quiet: bool,
+             **kw: Any) -> None:
     """Render a synthetic acquisition dump with ground_truth_depth.npy beside it."""
-    from pipeline.simulate.focus_stack import SimulationSpec
-    from pipeline.simulate.focus_stack import simulate as run
-
     try:
         width, height = (int(v) for v in size.lower().split("x"))
     except ValueError:
         raise InputError("--size", f"expected WIDTHxHEIGHT, got {size!r}") from None
-    spec = SimulationSpec(width=width, height=height, depth_range=depth_range, **kw)
-    run(spec, out, overwrite=overwrite, quiet=quiet)
+    if kind == "views":
+        from pipeline.simulate.views import ViewsSpec, simulate_views
+
+        spec = ViewsSpec(
+            width=width, height=height, optics=optics or "deep-scene", depth_range=depth_range,
+            baseline_mm=baseline, coc_px=coc_px, focus_mm=focus_mm,
+            textures=tuple(t for t in kw["texture"].split(",") if t) if kw["texture"]
+            != "gravel" else ViewsSpec.textures, zero_disparity_px=zero_disparity,
+            read_noise=kw["read_noise"], full_well=kw["full_well"], seed=kw["seed"])
+        simulate_views(spec, out, overwrite=overwrite, quiet=quiet)
+    else:
+        from pipeline.simulate.focus_stack import SimulationSpec
+        from pipeline.simulate.focus_stack import simulate as run
+
+        spec = SimulationSpec(width=width, height=height, depth_range=depth_range,
+                              optics=optics or "demo", **kw)
+        run(spec, out, overwrite=overwrite, quiet=quiet)
     if not quiet:
         click.echo(f"simulate: wrote {out}", err=True)

@@ -23,6 +23,7 @@ from kernels.geometric.reference import GeometricParams
 from kernels.mrf.reference import MRFParams
 from kernels.registration import RegistrationParams
 from kernels.scale_space import BlurBank
+from kernels.stereo.reference import StereoParams
 
 
 class ConfigValueError(ValueError):
@@ -306,6 +307,26 @@ class AifConfig(AifParams):
 
 
 @dataclass(frozen=True)
+class StereoConfig(StereoParams):
+    """``[stereo]``: ``dfd depth --method stereo`` (seed 003) and how its groups are fused."""
+
+    disparity_range: tuple[int, int] | None = None
+    fusion: str = "confidence"
+
+    FUSIONS: ClassVar[tuple[str, ...]] = ("confidence", "dfeet")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _one_of(self.fusion, "fusion", self.FUSIONS)
+        if self.disparity_range is not None:
+            lo, hi = self.disparity_range
+            _check(lo <= hi, "disparity_range", f"inverted range {list(self.disparity_range)}")
+
+    def params(self) -> StereoParams:
+        return kernel_part(StereoParams, self)
+
+
+@dataclass(frozen=True)
 class PipelineConfig:
     """Every section of the pipeline configuration (``configs/pipeline/default.toml``)."""
 
@@ -319,3 +340,4 @@ class PipelineConfig:
     register: RegisterConfig = field(default_factory=RegisterConfig)
     dff: DffConfig = field(default_factory=DffConfig)
     aif: AifConfig = field(default_factory=AifConfig)
+    stereo: StereoConfig = field(default_factory=StereoConfig)

@@ -2,7 +2,7 @@
 
 With ``--method auto`` (the default) the store's manifest picks one
 (:meth:`pipeline.store.manifest.Manifest.default_method`): ``geometric`` for calibrated sweeps,
-``dff`` for uncalibrated ones.
+``dff`` for uncalibrated ones, ``stereo`` for views dumps.
 """
 
 from __future__ import annotations
@@ -12,11 +12,13 @@ from pipeline.methods.base import DepthMethod, MethodPlan
 from pipeline.methods.dff import DffMethod
 from pipeline.methods.geometric import GeometricMethod
 from pipeline.methods.mrf import MRFMethod
+from pipeline.methods.stereo import StereoMethod
 
 METHODS: dict[str, type[DepthMethod]] = {
     GeometricMethod.name: GeometricMethod,
     DffMethod.name: DffMethod,
     MRFMethod.name: MRFMethod,
+    StereoMethod.name: StereoMethod,
 }
 
 

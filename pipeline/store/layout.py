@@ -268,9 +268,9 @@ class StagedOutputs:
             self._arrays[spec.name].attrs["dfd"] = {**provenance, "complete": True}
             target = self.store / spec.name
             target.parent.mkdir(parents=True, exist_ok=True)
-            parent_meta = target.parent / "zarr.json"
-            if target.parent != self.store and not parent_meta.exists():
-                zarr.open_group(target.parent, mode="a", zarr_format=3)
+            for parent in reversed(target.relative_to(self.store).parents[:-1]):
+                if not (self.store / parent / "zarr.json").exists():  # groups/0/: both levels
+                    zarr.open_group(self.store / parent, mode="a", zarr_format=3)
             if target.exists():
                 shutil.rmtree(target)
             os.rename(self.root / spec.name, target)

@@ -338,14 +338,107 @@ class StageManifest(FocusSweep):
         return cls(files, optics, m, positions, m["z_unit"], z_range, slope)
 
 
+VIEW_NAMES = ("left", "center", "right")
+
+
+@dataclass(frozen=True)
+class StereoGeometry:
+    """``stereo``: the baseline between neighbouring views and the focal length in pixels."""
+
+    baseline_mm: float
+    focal_length_px: float
+
+
+@dataclass(frozen=True)
+class ViewsManifest(Manifest):
+    """Left, centre and right views of one scene, for one or more focus groups (CONTRACT §6).
+
+    ``views[k]`` is frame ``k``'s ``(view, group)``. Depth is in mm when ``stereo`` is given
+    (``f·B/d``), otherwise only the disparity exists (unit ``px``).
+    """
+
+    views: tuple[tuple[str, int], ...]
+    stereo: StereoGeometry | None = None
+    disparity_range_px: tuple[float, float] | None = None
+    group_focus_mm: tuple[tuple[int, float], ...] = ()
+
+    sweep_kind: ClassVar[str] = "views"
+    min_frames: ClassVar[int] = 1  # parse names the missing view instead
+
+    @property
+    def depth_unit(self) -> str:
+        return "mm" if self.stereo is not None else "px"
+
+    @property
+    def groups(self) -> tuple[int, ...]:
+        return tuple(sorted({g for _, g in self.views}))
+
+    def frame_of(self, group: int, view: str) -> int:
+        """The index of ``view`` of ``group`` among the frames."""
+        return self.views.index((view, group))
+
+    def z_scale(self) -> tuple[float, str]:
+        return 1.0, "frame"
+
+    def default_method(self, blur_slope: float | None = None) -> str:
+        return "stereo"
+
+    @classmethod
+    def parse(cls, m: dict[str, Any], files: tuple[str, ...], where: str) -> Manifest:
+        views = []
+        for k, fr in enumerate(m["frames"]):
+            view = fr.get("view")
+            if view not in VIEW_NAMES:
+                raise InputError(f"{where}: frames[{k}].view",
+                                 f"must be one of {', '.join(VIEW_NAMES)}, got {view!r}")
+            group = fr.setdefault("group", 0)
+            if isinstance(group, bool) or not isinstance(group, int) or group < 0:
+                raise InputError(f"{where}: frames[{k}].group",
+                                 f"must be an integer >= 0, got {group!r}")
+            if (view, group) in views:
+                raise InputError(f"{where}: frames[{k}]",
+                                 f"a second {view} view of group {group}")
+            views.append((view, group))
+        for group in sorted({g for _, g in views}):
+            for view in VIEW_NAMES:
+                if (view, group) not in views:
+                    raise InputError(f"{where}: frames", f"group {group} has no {view} view")
+        stereo = None
+        if "stereo" in m:
+            raw = m["stereo"]
+            if not isinstance(raw, dict):
+                raise InputError(f"{where}: stereo", "must be an object")
+            stereo = StereoGeometry(*(number(raw.get(k), f"{where}: stereo.{k}", positive=True)
+                                      for k in ("baseline_mm", "focal_length_px")))
+            raw.update(vars(stereo))
+        d_range = None
+        if "disparity_range_px" in m:
+            d_range = value_range(m["disparity_range_px"], f"{where}: disparity_range_px",
+                                  False)
+            m["disparity_range_px"] = list(d_range)
+        focus = []
+        for k, entry in enumerate(m.get("groups", [])):
+            if not isinstance(entry, dict) or not isinstance(entry.get("id"), int):
+                raise InputError(f"{where}: groups[{k}].id", "must be an integer group id")
+            if "focus_distance_mm" in entry:
+                focus.append((entry["id"], number(entry["focus_distance_mm"],
+                                                  f"{where}: groups[{k}].focus_distance_mm",
+                                                  positive=True)))
+        optics = Optics.parse(m["optics"], where) if "optics" in m else None
+        return cls(files, optics, m, tuple(views), stereo, d_range, tuple(focus))
+
+
 KINDS: dict[str, type[Manifest]] = {
     ImageDistanceManifest.sweep_kind: ImageDistanceManifest,
     StageManifest.sweep_kind: StageManifest,
+    ViewsManifest.sweep_kind: ViewsManifest,
 }
 
 
 def _infer_kind(frames: list[Any]) -> str:
     first = frames[0] if frames and isinstance(frames[0], dict) else {}
+    if "view" in first:
+        return "views"
     return "image_distance" if "image_distance_mm" in first else "stage"
 
 
