@@ -24,8 +24,6 @@ from __future__ import annotations
 import argparse
 import functools
 import math
-import os
-import platform
 import time
 from collections.abc import Callable
 from datetime import UTC, datetime
@@ -35,6 +33,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from benchmarks.common import machine_info, machine_line
 from kernels import BackendSpec, get_backend
 from kernels.depth_fusion import (
     ConfidenceFusionParams,
@@ -50,12 +49,11 @@ from kernels.optics import (
     plan_focus_settings,
 )
 from kernels.render_views import RenderedViews, deep_scene, render_views
-from kernels.runtime import BackendUnavailable
+from kernels.runtime import BackendUnavailable, cache_dir
 from kernels.stereo.reference import StereoParams, stereo_disparity
 from pipeline.simulate.scenes import load_texture
 
 ROOT = Path(__file__).resolve().parents[1]
-CACHE = ROOT / "datasets" / "generated" / "stereo"
 SHAPE = (480, 640)
 PIXEL_MM = 0.006
 FOCAL_MM = 12.0
@@ -84,9 +82,9 @@ def disparity_range() -> tuple[int, int]:
 
 def render(seed: int, textures: tuple[str, ...], f_number: float,
            focus_mm: list[float]) -> RenderedViews:
-    """One scene for these focus settings (cached under datasets/generated/stereo)."""
-    tag = f"{seed}-f{f_number:g}-" + "-".join(f"{f:.0f}" for f in focus_mm)
-    path = CACHE / f"{tag}.npz"
+    """One scene for these focus settings (cached under ``DFD_CACHE_DIR/renders``)."""
+    tag = f"views-{seed}-f{f_number:g}-" + "-".join(f"{f:.0f}" for f in focus_mm)
+    path = cache_dir("renders") / f"{tag}.npz"
     if path.exists():
         with np.load(path) as z:
             return RenderedViews(z["views"], z["sharp"], z["depth_mm"], z["disparity"],
@@ -96,7 +94,6 @@ def render(seed: int, textures: tuple[str, ...], f_number: float,
     depths = [rng.uniform(550, 800), rng.uniform(900, 1600), rng.uniform(1800, 3500)]
     layers = deep_scene(SHAPE, tex, FOCAL_PX, BASELINE_MM, depths, FAR_MM, NEAR_MM, rng)
     r = render_views(layers, SHAPE, lens(f_number), FOCAL_PX, BASELINE_MM, focus_mm, rng)
-    CACHE.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(path, views=r.views, sharp=r.sharp, depth_mm=r.depth_mm,
                         disparity=r.disparity, focus=np.array(r.focus_distance_mm))
     return r
@@ -144,9 +141,7 @@ def sgbm(center: np.ndarray, right: np.ndarray, d_range: tuple[int, int]) -> tup
 
 
 def machine() -> str:
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan
-    return (f"{datetime.now(UTC).date()} · {platform.machine()} · {os.cpu_count()} CPUs · "
-            f"load average {load:.1f} at the start")
+    return f"{datetime.now(UTC).date()} · {machine_line(machine_info())}"
 
 
 def stereo_section(backends: list[str], repeats: int) -> list[str]:

@@ -201,12 +201,6 @@ def render_views(layers: Sequence[Layer], shape: tuple[int, int], lens: ThinLens
         focus_distance_mm=tuple(float(f) for f in focus_distance_mm))
 
 
-def plane_through(points: Sequence[tuple[float, float, float]]) -> tuple[float, float, float]:
-    """``(a, b_x, b_y)`` of the disparity plane through three ``(x, y, d)`` points."""
-    m = np.array([[1.0, x, y] for x, y, _ in points])
-    return tuple(float(c) for c in np.linalg.solve(m, [d for _, _, d in points]))
-
-
 def deep_scene(shape: tuple[int, int], textures: Sequence[NDArray[np.float32]],
                focal_length_px: float, baseline_mm: float,
                object_depths_mm: Sequence[float], far_mm: float, near_floor_mm: float,

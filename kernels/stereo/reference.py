@@ -41,8 +41,9 @@ confidence ``(1 − S_best/S_second)`` where consistent and 0 elsewhere, and DER
 median (its step f).
 
 Halo: the costs read one pixel around each pixel, but SGM's paths cross the whole image, so
-stereo runs on whole frames (or on row bands of full width whose overlap is discarded, which is
-approximate near band edges); there is no exact tile halo.
+no finite halo makes a tile equal the whole image: stereo runs on whole frames (the pipeline
+runs it as one tile). Memory: the cost volume (2 bytes) and the path sums (2 bytes on the fast
+backends, 4 here) per pixel and label.
 """
 
 from __future__ import annotations
