@@ -197,3 +197,23 @@ def test_stereo_on_a_focus_sweep_is_an_error(capsys, small_dump, tmp_path):
     store = tmp_path / "sweep.zarr"
     assert run_cli("ingest", "-q", small_dump, store) == 0
     fails(capsys, "depth", store, "--method", "stereo", needle="views dump")
+
+
+def test_fuse_takes_dfd_maps_of_focus_sweeps(capsys, small_dump, tmp_path):
+    """DFD stores fuse too: their frames are the focus evidence, their depth is in mm."""
+    store = tmp_path / "sweep.zarr"
+    assert run_cli("ingest", "-q", small_dump, store) == 0
+    assert run_cli("depth", "-q", store, "--method", "dff") == 0
+    out = tmp_path / "fused.zarr"
+    for method in ("confidence", "dfeet"):
+        assert run_cli("fuse", "-q", store, store, "--out", out, "--method", method,
+                       "--overwrite") == 0
+        fused = np.asarray(open_store(out)["depth"][...])
+        single = np.asarray(open_store(store)["depth"][...])
+        agree = np.isfinite(single)
+        # two copies of one map: the fusion keeps it where it has a depth (the confidence
+        # fusion's final 5×5 median moves a pixel by little against the scene's depth range)
+        diff = np.abs(fused[agree] - single[agree])
+        span = np.ptp(single[agree])
+        assert np.median(diff) < 0.01 * span and np.percentile(diff, 95) < 0.1 * span
+        assert np.all(np.isfinite(fused))
