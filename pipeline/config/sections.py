@@ -18,6 +18,7 @@ from typing import Any, ClassVar
 
 from kernels.aif import AifParams
 from kernels.backends import BACKENDS, BackendSpec
+from kernels.defocus_map.reference import DefocusMapParams
 from kernels.focus import FocusParams
 from kernels.geometric.reference import GeometricParams
 from kernels.mrf.reference import MRFParams
@@ -327,6 +328,31 @@ class StereoConfig(StereoParams):
 
 
 @dataclass(frozen=True)
+class DefocusMapConfig(DefocusMapParams):
+    """``[defocus_map]``: the single-image defocus map (seed 001; :mod:`kernels.defocus_map`).
+
+    ``frame``: which frame of a stack (an index, or ``"all"``); a single-image store needs
+    none. ``whole_image_pixels``: up to this size the map is computed on the whole image as
+    one tile (segments and propagation are whole-image operations); beyond, on the store's
+    tiles with the method's halo (``segment_context`` widens it).
+    """
+
+    frame: int | str | None = None
+    whole_image_pixels: int = 1 << 22
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check(self.frame is None or self.frame == "all"
+               or (isinstance(self.frame, int) and self.frame >= 0),
+               "frame", f'must be a frame index >= 0 or "all", got {self.frame!r}')
+        _check(self.whole_image_pixels >= 0, "whole_image_pixels",
+               "must be >= 0 (0: always tile)")
+
+    def params(self) -> DefocusMapParams:
+        return kernel_part(DefocusMapParams, self)
+
+
+@dataclass(frozen=True)
 class PipelineConfig:
     """Every section of the pipeline configuration (``configs/pipeline/default.toml``)."""
 
@@ -340,4 +366,5 @@ class PipelineConfig:
     register: RegisterConfig = field(default_factory=RegisterConfig)
     dff: DffConfig = field(default_factory=DffConfig)
     aif: AifConfig = field(default_factory=AifConfig)
+    defocus_map: DefocusMapConfig = field(default_factory=DefocusMapConfig)
     stereo: StereoConfig = field(default_factory=StereoConfig)

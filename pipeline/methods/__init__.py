@@ -2,13 +2,14 @@
 
 With ``--method auto`` (the default) the store's manifest picks one
 (:meth:`pipeline.store.manifest.Manifest.default_method`): ``geometric`` for calibrated sweeps,
-``dff`` for uncalibrated ones, ``stereo`` for views dumps.
+``dff`` for uncalibrated ones, ``defocus-map`` for single images, ``stereo`` for views dumps.
 """
 
 from __future__ import annotations
 
 from pipeline.errors import InputError
 from pipeline.methods.base import DepthMethod, MethodPlan
+from pipeline.methods.defocus_map import DefocusMapMethod
 from pipeline.methods.dff import DffMethod
 from pipeline.methods.geometric import GeometricMethod
 from pipeline.methods.mrf import MRFMethod
@@ -18,6 +19,7 @@ METHODS: dict[str, type[DepthMethod]] = {
     GeometricMethod.name: GeometricMethod,
     DffMethod.name: DffMethod,
     MRFMethod.name: MRFMethod,
+    DefocusMapMethod.name: DefocusMapMethod,
     StereoMethod.name: StereoMethod,
 }
 
