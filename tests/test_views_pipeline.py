@@ -217,3 +217,11 @@ def test_fuse_takes_dfd_maps_of_focus_sweeps(capsys, small_dump, tmp_path):
         span = np.ptp(single[agree])
         assert np.median(diff) < 0.01 * span and np.percentile(diff, 95) < 0.1 * span
         assert np.all(np.isfinite(fused))
+
+
+@pytest.mark.parametrize("option,value,field", [("--baseline", "0", "--baseline"),
+                                                ("--depth-range", "900 500", "--depth-range")])
+def test_simulate_views_bad_options(capsys, tmp_path, option, value, field):
+    fails(capsys, "simulate", "--kind", "views", "--out", tmp_path / "v", "--size", "64x48",
+          option, *value.split(), needle=field)
+    assert not (tmp_path / "v").exists()

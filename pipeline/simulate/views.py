@@ -80,7 +80,8 @@ def simulate_views(spec: ViewsSpec, out: str | Path, overwrite: bool = False,
     near, far = spec.depth_range or preset.get("depth_range_mm", (None, None))
     if near is None or not near < far:
         raise InputError("--depth-range", "a views scene needs near < far (mm)")
-    baseline = spec.baseline_mm or float(preset.get("stereo", {}).get("baseline_mm", 15.0))
+    baseline = (spec.baseline_mm if spec.baseline_mm is not None
+                else float(preset.get("stereo", {}).get("baseline_mm", 15.0)))
     if not baseline > 0:
         raise InputError("--baseline", f"must be > 0 mm, got {baseline}")
     with optics_errors():
