@@ -37,6 +37,16 @@ OPERATIONS: dict[str, dict[str, str]] = {
         "taichi": "kernels.mrf.taichi:solve",
         "opencl": "kernels.mrf.opencl:solve",
     },
+    "stereo_cost_volume": {
+        "numpy": "kernels.stereo.reference:cost_volume",
+        "taichi": "kernels.stereo.taichi:cost_volume",
+        "opencl": "kernels.stereo.opencl:cost_volume",
+    },
+    "stereo_match": {
+        "numpy": "kernels.stereo.reference:match",
+        "taichi": "kernels.stereo.taichi:match",
+        "opencl": "kernels.stereo.opencl:match",
+    },
     "defocus_map": {
         "numpy": "kernels.defocus_map.reference:defocus_map",
         "taichi": "kernels.defocus_map.taichi:defocus_map",

@@ -2,7 +2,7 @@
 
 With ``--method auto`` (the default) the store's manifest picks one
 (:meth:`pipeline.store.manifest.Manifest.default_method`): ``geometric`` for calibrated sweeps,
-``dff`` for uncalibrated ones, ``defocus-map`` for single images.
+``dff`` for uncalibrated ones, ``defocus-map`` for single images, ``stereo`` for views dumps.
 """
 
 from __future__ import annotations
@@ -13,12 +13,14 @@ from pipeline.methods.defocus_map import DefocusMapMethod
 from pipeline.methods.dff import DffMethod
 from pipeline.methods.geometric import GeometricMethod
 from pipeline.methods.mrf import MRFMethod
+from pipeline.methods.stereo import StereoMethod
 
 METHODS: dict[str, type[DepthMethod]] = {
     GeometricMethod.name: GeometricMethod,
     DffMethod.name: DffMethod,
     MRFMethod.name: MRFMethod,
     DefocusMapMethod.name: DefocusMapMethod,
+    StereoMethod.name: StereoMethod,
 }
 
 
