@@ -25,6 +25,7 @@ from kernels.mrf.reference import MRFParams
 from kernels.optics import BLUR_DEPTH_MODELS
 from kernels.registration import RegistrationParams
 from kernels.scale_space import BlurBank
+from kernels.stereo.reference import StereoParams
 from kernels.structured_light.reference import FitParams
 
 
@@ -309,6 +310,26 @@ class AifConfig(AifParams):
 
 
 @dataclass(frozen=True)
+class StereoConfig(StereoParams):
+    """``[stereo]``: ``dfd depth --method stereo`` (seed 003) and how its groups are fused."""
+
+    disparity_range: tuple[int, int] | None = None
+    fusion: str = "confidence"
+
+    FUSIONS: ClassVar[tuple[str, ...]] = ("confidence", "dfeet")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _one_of(self.fusion, "fusion", self.FUSIONS)
+        if self.disparity_range is not None:
+            lo, hi = self.disparity_range
+            _check(lo <= hi, "disparity_range", f"inverted range {list(self.disparity_range)}")
+
+    def params(self) -> StereoParams:
+        return kernel_part(StereoParams, self)
+
+
+@dataclass(frozen=True)
 class DefocusMapConfig(DefocusMapParams):
     """``[defocus_map]``: the single-image defocus map (seed 001; :mod:`kernels.defocus_map`).
 
@@ -375,4 +396,5 @@ class PipelineConfig:
     dff: DffConfig = field(default_factory=DffConfig)
     aif: AifConfig = field(default_factory=AifConfig)
     defocus_map: DefocusMapConfig = field(default_factory=DefocusMapConfig)
+    stereo: StereoConfig = field(default_factory=StereoConfig)
     structured_light: StructuredLightConfig = field(default_factory=StructuredLightConfig)

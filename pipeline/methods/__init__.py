@@ -2,8 +2,8 @@
 
 With ``--method auto`` (the default) the store's manifest picks one
 (:meth:`pipeline.store.manifest.Manifest.default_method`): ``geometric`` for calibrated sweeps,
-``dff`` for uncalibrated ones, ``defocus-map`` for single images, ``structured-light`` for
-projected stripes.
+``dff`` for uncalibrated ones, ``defocus-map`` for single images, ``stereo`` for views dumps,
+``structured-light`` for projected stripes.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from pipeline.methods.defocus_map import DefocusMapMethod
 from pipeline.methods.dff import DffMethod
 from pipeline.methods.geometric import GeometricMethod
 from pipeline.methods.mrf import MRFMethod
+from pipeline.methods.stereo import StereoMethod
 from pipeline.methods.structured_light import StructuredLightMethod
 
 METHODS: dict[str, type[DepthMethod]] = {
@@ -21,6 +22,7 @@ METHODS: dict[str, type[DepthMethod]] = {
     DffMethod.name: DffMethod,
     MRFMethod.name: MRFMethod,
     DefocusMapMethod.name: DefocusMapMethod,
+    StereoMethod.name: StereoMethod,
     StructuredLightMethod.name: StructuredLightMethod,
 }
 
