@@ -4,7 +4,9 @@
 ``--kind single`` one photograph of a layered scene with ``ground_truth_blur.npy`` and
 ``ground_truth_depth.npy`` (:mod:`pipeline.simulate.single_image`, CONTRACT §4); ``--kind
 views`` three views of a deep scene for several focus groups, with ``ground_truth_depth.npy``
-and ``ground_truth_disparity.npy`` (:mod:`pipeline.simulate.views`, CONTRACT §6).
+and ``ground_truth_disparity.npy`` (:mod:`pipeline.simulate.views`, CONTRACT §6);
+``--kind structured-light`` phase-shifted stripes with flat, dark and calibration frames
+(:mod:`pipeline.simulate.structured_light`, CONTRACT §5).
 """
 
 from __future__ import annotations
@@ -17,15 +19,17 @@ import click
 from pipeline.errors import InputError
 
 SINGLE_ONLY = ("planes", "sigma_max", "focus_side", "soft_edge", "blurry_texture", "slanted")
+STRUCTURED_ONLY = ("phases", "period", "duty", "orientation", "projector_focus", "aperture",
+                   "psf", "camera_focus", "calibration_depths", "no_flat", "no_dark")
 VIEWS_ONLY = ("baseline", "coc_px", "focus_mm", "zero_disparity")
 
 
 @click.command()
 @click.option("--out", type=click.Path(path_type=Path), required=True)
-@click.option("--kind", type=click.Choice(["stack", "single", "views"]), default="stack",
-              show_default=True,
-              help="A focus stack, one photograph (seed 001), or three views per focus group "
-                   "(seed 003).")
+@click.option("--kind", type=click.Choice(["stack", "single", "views", "structured-light"]),
+              default="stack", show_default=True,
+              help="A focus stack, one photograph (seed 001), three views per focus group "
+                   "(seed 003), or projected stripes (seed 002).")
 @click.option("--planes", type=int, default=4, show_default=True,
               help="single: planes of the layered scene, backdrop included.")
 @click.option("--sigma-max", type=float, default=4.0, show_default=True,
@@ -45,8 +49,29 @@ VIEWS_ONLY = ("baseline", "coc_px", "focus_mm", "zero_disparity")
               help="views: focus distance of a group (mm; repeat; default: planned).")
 @click.option("--zero-disparity", type=float, default=0.0, show_default=True,
               help="views: disparity (px) that the side views are shifted to cancel.")
-@click.option("--scene", default="gradient", show_default=True,
-              help="gradient | staircase | dome | waves | flat")
+@click.option("--scene", default=None,
+              help="stack: gradient (default) | staircase | dome | waves | flat; "
+                   "structured-light: staircase (default) | plane | tilted | dome | waves")
+@click.option("--phases", type=int, default=4, show_default=True,
+              help="structured-light: frames, at equally spaced stripe phases.")
+@click.option("--period", type=float, default=16.0, show_default=True,
+              help="structured-light: stripe period (px).")
+@click.option("--duty", type=float, default=0.5, show_default=True,
+              help="structured-light: lit share of a period.")
+@click.option("--orientation", default="vertical", show_default=True,
+              help="structured-light: vertical | horizontal stripes.")
+@click.option("--projector-focus", type=float, default=380.0, show_default=True,
+              help="structured-light: the projector's focus distance (mm).")
+@click.option("--aperture", type=float, default=4.4, show_default=True,
+              help="structured-light: the projector's aperture radius (mm).")
+@click.option("--psf", default="gaussian", show_default=True,
+              help="structured-light: the projector's PSF, gaussian | pillbox.")
+@click.option("--camera-focus", type=float, default=None,
+              help="structured-light: focus the camera here (mm); default: sharp everywhere.")
+@click.option("--calibration-depths", type=int, default=7, show_default=True,
+              help="structured-light: flat-target frames across the range ±5 mm.")
+@click.option("--no-flat", is_flag=True, help="structured-light: no flat frame.")
+@click.option("--no-dark", is_flag=True, help="structured-light: no dark frame.")
 @click.option("--texture", default="gravel", show_default=True,
               help="A scikit-image sample name or an image file (single: a comma-separated "
                    "list, one per plane; views: for wall, floor and objects, default a set "
@@ -88,8 +113,26 @@ def simulate(out: Path, kind: str, size: str, depth_range: tuple[float, float] |
     except ValueError:
         raise InputError("--size", f"expected WIDTHxHEIGHT, got {size!r}") from None
     single = {k: kw.pop(k) for k in SINGLE_ONLY}
+    structured = {k: kw.pop(k) for k in STRUCTURED_ONLY}
+    scene = kw.pop("scene")
     views = {k: kw.pop(k) for k in VIEWS_ONLY}
-    if kind == "views":
+    if kind == "structured-light":
+        from pipeline.simulate.structured_light import StructuredLightSpec, simulate_structured
+
+        spec = StructuredLightSpec(
+            scene=scene or "staircase", texture=kw["texture"], width=width, height=height,
+            phases=structured["phases"], period_px=structured["period"],
+            duty=structured["duty"], orientation=structured["orientation"],
+            depth_range=tuple(depth_range) if depth_range else (395.0, 445.0),
+            projector_focus_mm=structured["projector_focus"],
+            aperture_radius_mm=structured["aperture"], psf=structured["psf"],
+            camera_focus_mm=structured["camera_focus"],
+            calibration_depths=structured["calibration_depths"],
+            flat=not structured["no_flat"], dark=not structured["no_dark"],
+            read_noise=kw["read_noise"], full_well=kw["full_well"], dtype=kw["dtype"],
+            seed=kw["seed"])
+        simulate_structured(spec, out, overwrite=overwrite)
+    elif kind == "views":
         from pipeline.simulate.views import ViewsSpec, simulate_views
 
         textures = tuple(t for t in kw["texture"].split(",") if t)
@@ -112,7 +155,7 @@ def simulate(out: Path, kind: str, size: str, depth_range: tuple[float, float] |
         from pipeline.simulate.focus_stack import simulate as run
 
         spec = SimulationSpec(width=width, height=height, depth_range=depth_range,
-                              optics=optics or "demo", **kw)
+                              scene=scene or "gradient", optics=optics or "demo", **kw)
         run(spec, out, overwrite=overwrite, quiet=quiet)
     if not quiet:
         click.echo(f"simulate: wrote {out}", err=True)
