@@ -16,27 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from kernels.defocus_map import reference as ref
-from kernels.runtime import BackendUnavailable, init_taichi, taichi_info, taichi_lock
-
-
-def _arch(device: str | None) -> list[str]:
-    if device in (None, "cpu"):
-        return ["cpu"]
-    if device == "gpu":
-        return ["cuda", "vulkan"]
-    if device in ("cuda", "vulkan"):
-        return [device]
-    raise BackendUnavailable(f"taichi device must be cpu, cuda, vulkan or gpu, got {device!r}")
-
-
-def _start(device: str | None, threads: int | None) -> Any:
-    errors = []
-    for arch in _arch(device):
-        try:
-            return init_taichi(arch, threads)
-        except BackendUnavailable as e:
-            errors.append(str(e))
-    raise BackendUnavailable("; ".join(errors))
+from kernels.runtime import start_taichi, taichi_info, taichi_lock
 
 
 @functools.cache
@@ -252,7 +232,7 @@ class TaichiStages:
     """:class:`kernels.defocus_map.reference.PixelStages` on Taichi."""
 
     def __init__(self, device: str | None = None, threads: int | None = None) -> None:
-        self.ti = _start(device, threads)
+        self.ti = start_taichi(device, threads)
 
     def _array(self, a: NDArray | tuple[int, ...], dtype: Any = None) -> Any:
         ti = self.ti
@@ -327,6 +307,6 @@ def defocus_map(image: NDArray, params: ref.DefocusMapParams | None = None,
 
 
 def describe(device: str | None = None, threads: int | None = None) -> dict[str, Any]:
-    ti = _start(device, threads)
+    ti = start_taichi(device, threads)
     return {"backend": "taichi", "device": taichi_info().get("arch"),
             "threads": threads, "versions": {"taichi": ".".join(map(str, ti.__version__))}}

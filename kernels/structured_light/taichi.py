@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from kernels.runtime import BackendUnavailable, init_taichi, taichi_info, taichi_lock
+from kernels.runtime import start_taichi, taichi_info, taichi_lock
 from kernels.structured_light.reference import (
     LAMBDA_MAX,
     LAMBDA_START,
@@ -28,26 +28,6 @@ from kernels.structured_light.reference import (
 
 PLANES = 10  # sigma l/r, se l/r, confidence l/r, shift, amplitude, base, residual
 NP = 5
-
-
-def _arch(device: str | None) -> list[str]:
-    if device in (None, "cpu"):
-        return ["cpu"]
-    if device == "gpu":
-        return ["cuda", "vulkan"]
-    if device in ("cuda", "vulkan"):
-        return [device]
-    raise BackendUnavailable(f"taichi device must be cpu, cuda, vulkan or gpu, got {device!r}")
-
-
-def _start(device: str | None, threads: int | None) -> Any:
-    errors = []
-    for arch in _arch(device):
-        try:
-            return init_taichi(arch, threads)
-        except BackendUnavailable as e:
-            errors.append(str(e))
-    raise BackendUnavailable("; ".join(errors))
 
 
 @functools.cache
@@ -343,7 +323,7 @@ def fit_stripes(
     threads: int | None = None,
 ) -> StripeFits:
     """:func:`kernels.structured_light.reference.fit_stripes` on Taichi."""
-    ti = _start(device, threads)
+    ti = start_taichi(device, threads)
     img = np.ascontiguousarray(image, dtype=np.float32)
     rows, width = img.shape
     windows = stripe_windows(width, centre0, pattern, params, x0)
@@ -371,6 +351,6 @@ def fit_stripes(
 
 
 def describe(device: str | None = None, threads: int | None = None) -> dict[str, Any]:
-    ti = _start(device, threads)
+    ti = start_taichi(device, threads)
     return {"backend": "taichi", "device": taichi_info().get("arch"),
             "threads": threads, "versions": {"taichi": ".".join(map(str, ti.__version__))}}
