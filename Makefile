@@ -8,11 +8,13 @@ STAMP := $(VENV)/.installed
 OUT ?= out
 export DFD_CACHE_DIR ?= $(CURDIR)/.cache
 
-.PHONY: setup test test-fast demo accuracy bench bench-scaling big-scan big-run real lint clean
+.PHONY: setup test test-fast demo accuracy bench bench-scaling bench-mesh bench-real bench-all \
+	big-scan big-run real lint clean datasets dataset report
 
 setup: $(STAMP)
 
 # open3d-cpu links libusb-1.0; a fresh Debian has no copy, so install it with apt when root.
+# The report's browser test drives Debian's chromium (Playwright cannot download its own here).
 $(STAMP): pyproject.toml setup.py constraints.txt
 	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0; then \
 	  if [ "$$(id -u)" = 0 ]; then \
@@ -20,6 +22,13 @@ $(STAMP): pyproject.toml setup.py constraints.txt
 	    apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || \
 	      (apt-get update -q >/dev/null && apt-get install -y -q libusb-1.0-0 >/dev/null); \
 	  else echo "setup: libusb-1.0 is missing and we are not root; open3d will not import" >&2; fi; \
+	fi
+	@if ! command -v chromium >/dev/null 2>&1; then \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    echo "setup: installing chromium for the report's browser test (apt)"; \
+	    apt-get install -y -q chromium >/dev/null 2>&1 || \
+	      (apt-get update -q >/dev/null && apt-get install -y -q chromium >/dev/null); \
+	  else echo "setup: chromium is missing and we are not root; the browser test will be skipped" >&2; fi; \
 	fi
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
@@ -72,3 +81,43 @@ accuracy: setup
 # Chunked vs in-memory throughput, workers, tile size; writes benchmarks/SCALING.md.
 bench-scaling: setup
 	$(PY) -m benchmarks.scaling
+
+# dfd mesh against Open3D/SciPy baselines (numbers in out/bench-mesh/results.json; MESH.md).
+bench-mesh: setup
+	$(PY) -m benchmarks.mesh_bench
+
+# Uncalibrated sweeps, all-in-focus, registration and speed; writes benchmarks/results/*.json,
+# benchmarks/REAL.md and the README tables.
+bench-real: setup
+	for b in uncalibrated aif registration speed report; do $(PY) -m benchmarks.real_stacks $$b || exit 1; done
+
+# Every kernel benchmark and accuracy table, one after the other (never in parallel: they time).
+# The large scan (`make big-run`, benchmarks/LARGE.md) is not in it.
+bench-all: setup
+	$(MAKE) --no-print-directory -j1 bench accuracy bench-scaling bench-mesh bench-real
+
+# Dataset runs (README "Dataset runs"): one descriptor per dataset in datasets/, one output
+# folder per dataset in out/datasets/. `dfd run` skips every step whose inputs and parameters
+# did not change, so a second `make datasets` does no work. `make -j datasets` runs them in
+# parallel. datasets/large/ (the 8192² scan) is left out: `make dataset NAME=big-8k`.
+DATASETS_OUT ?= $(OUT)/datasets
+DATASET_NAMES := $(basename $(notdir $(wildcard datasets/*.toml)))
+DATASET_TARGETS := $(addprefix dataset-,$(DATASET_NAMES))
+RUN_ARGS ?=
+.PHONY: $(DATASET_TARGETS)
+
+datasets: $(DATASET_TARGETS)
+	@$(DFD) report --datasets datasets --out $(DATASETS_OUT) --last-runs
+
+$(DATASET_TARGETS): dataset-%: setup
+	@$(DFD) run datasets/$*.toml --out $(DATASETS_OUT)/$* $(RUN_ARGS)
+
+dataset: setup
+	@test -n "$(NAME)" || { echo "usage: make dataset NAME=pcb-7 (a descriptor in datasets/ or datasets/large/)" >&2; exit 2; }
+	@d=$$(ls datasets/$(NAME).toml datasets/large/$(NAME).toml 2>/dev/null | head -1); \
+	  test -n "$$d" || { echo "make dataset: no datasets/$(NAME).toml or datasets/large/$(NAME).toml" >&2; exit 2; }; \
+	  $(DFD) run $$d --out $(DATASETS_OUT)/$(NAME) $(RUN_ARGS)
+
+# out/datasets/index.html and SUMMARY.md; after the runs when both are asked for (`make -j datasets report`).
+report: setup $(if $(filter datasets,$(MAKECMDGOALS)),datasets)
+	$(DFD) report --datasets datasets --out $(DATASETS_OUT)

@@ -23,6 +23,8 @@ from pipeline.cli.export import export
 from pipeline.cli.ingest import ingest
 from pipeline.cli.mesh import mesh
 from pipeline.cli.register import register
+from pipeline.cli.report import report
+from pipeline.cli.run import run
 from pipeline.cli.simulate import simulate
 from pipeline.errors import InputError
 
@@ -34,7 +36,7 @@ def cli() -> None:
 
 
 for command in (ingest, depth, export, simulate, evaluate, demo, mesh, register, aif, backends,
-                bench):
+                bench, run, report):
     cli.add_command(command)
 
 

@@ -338,6 +338,7 @@ class DffConfig:
 class AifConfig:
     """``[aif]``: ``dfd aif`` (:mod:`kernels.aif`, seed 004)."""
 
+    method: str = "sr"
     input: str | None = None  # frames | registered | auto; default: as [depth] input
     wavelet: str = AifParams.wavelet
     levels: int = AifParams.levels
@@ -354,7 +355,10 @@ class AifConfig:
     seed: int = AifParams.seed
     blend_sigma: float = 1.5
 
+    METHODS: ClassVar[tuple[str, ...]] = ("sr", "pick", "argmax")
+
     def __post_init__(self) -> None:
+        _one_of(self.method, "method", self.METHODS)
         self.params()
         if self.input is not None:
             _one_of(self.input, "input", DepthConfig.INPUTS)

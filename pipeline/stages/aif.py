@@ -31,6 +31,7 @@ from kernels.focus import depth_from_focus
 from kernels.noise import stack_noise_sigma
 from pipeline import __version__
 from pipeline.config import PipelineConfig
+from pipeline.config.sections import AifConfig
 from pipeline.errors import InputError
 from pipeline.methods.base import intensity_scale
 from pipeline.progress import Progress
@@ -45,7 +46,7 @@ from pipeline.store.layout import (
 )
 from pipeline.store.manifest import FocusSweep
 
-METHODS = ("sr", "pick", "argmax")
+METHODS = AifConfig.METHODS
 
 
 def focus_index(lum: np.ndarray, manifest: FocusSweep, config: PipelineConfig) -> np.ndarray:
@@ -55,9 +56,10 @@ def focus_index(lum: np.ndarray, manifest: FocusSweep, config: PipelineConfig) -
     return peak.index.astype(np.float32)
 
 
-def run_aif(store: str | Path, config: PipelineConfig, method: str = "sr",
+def run_aif(store: str | Path, config: PipelineConfig, method: str | None = None,
             quiet: bool = False) -> dict[str, Any]:
-    """Fuse the stack of ``store`` into ``aif`` by ``method``."""
+    """Fuse the stack of ``store`` into ``aif`` by ``method`` (default ``aif.method``)."""
+    method = method or config.aif.method
     if method not in METHODS:
         raise InputError("--method", f"unknown all-in-focus method {method!r} "
                                      f"(known: {', '.join(METHODS)})")

@@ -99,9 +99,17 @@ class StoreWriter:
 
 
 def ingest(dump: str | Path, store: str | Path, overwrite: bool = False, tile: int = st.TILE,
-           quiet: bool = False) -> Path:
-    """Validate ``dump`` and write it to ``store``; returns the store path."""
+           quiet: bool = False, manifest: Manifest | None = None) -> Path:
+    """Validate ``dump`` and write it to ``store``; returns the store path.
+
+    ``manifest`` is recorded instead of the dump's own (the same frames: ``dfd run`` merges a
+    descriptor's ``[acquisition]`` keys into it).
+    """
     acq = open_dump(dump)
+    if manifest is not None:
+        if manifest.files != acq.manifest.files:
+            raise ValueError("a replacement manifest must list the dump's own frames")
+        acq.manifest = manifest
     writer = StoreWriter(Path(store), overwrite, tile)
     progress = Progress("ingest", acq.n_frames, "frames", quiet)
     if acq.skipped:
