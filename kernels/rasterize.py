@@ -25,8 +25,10 @@ from numpy.typing import NDArray
 # Candidate pixels evaluated per vectorised pass (bounds the temporaries to ~100 MB).
 FRAGMENT_BATCH = 1 << 22
 CLAY = (0.42, 0.43, 0.45)  # linear albedo of untextured faces
-# Triangles are grouped by the side of their screen bounding box; a group of side S tests S²
-# candidate pixels per triangle, so classes grow by about √2 to waste at most half of them.
+# Triangles are grouped by the width and the height of their screen bounding box; a group of
+# W × H tests W·H candidate pixels per triangle, so classes grow by about √2 to waste at most
+# half of them in each direction (tall thin triangles, such as a preview's plinth walls, test
+# their own box, not the square around it).
 SIZE_CLASSES = (0, 1, 2, 3, 4, 5, 6, 8, 11, 16, 23, 32, 45, 64, 91, 128, 181, 256)
 
 
@@ -109,7 +111,8 @@ def rasterize(screen: NDArray, faces: NDArray, width: int, height: int
     x0, y0 = np.maximum(x0, 0), np.maximum(y0, 0)
     x1, y1 = np.minimum(x1, width - 1), np.minimum(y1, height - 1)
     ok &= (x1 >= x0) & (y1 >= y0)
-    size = np.where(ok, np.maximum(x1 - x0, y1 - y0) + 1, 0).astype(np.int64)
+    box_w = np.where(ok, x1 - x0 + 1, 0).astype(np.int64)
+    box_h = np.where(ok, y1 - y0 + 1, 0).astype(np.int64)
     # Edge functions w_k(x, y) = A_k·x + B_k·y + C_k, normalised by the signed area so that
     # inside a triangle all three are in [0, 1] and they are its screen barycentrics.
     xs, ys = p[:, :, 0], p[:, :, 1]
@@ -125,19 +128,21 @@ def rasterize(screen: NDArray, faces: NDArray, width: int, height: int
         coef[:, k, 2] = ((ys[:, j] - ys[:, i]) * xs[:, i] - (xs[:, j] - xs[:, i]) * ys[:, i]) * inv
     inv_z = 1.0 / np.where(ok[:, None], p[:, :, 2], 1.0)
     frags = []
-    for lower, side in zip(SIZE_CLASSES[:-1], SIZE_CLASSES[1:], strict=True):
-        ids = np.flatnonzero(ok & (size > lower) & (size <= side))
-        if ids.size == 0:
-            continue
-        dy, dx = np.divmod(np.arange(side * side), side)
-        per = max(1, FRAGMENT_BATCH // (side * side))
+    classes = np.asarray(SIZE_CLASSES)
+    column, row = np.searchsorted(classes, box_w), np.searchsorted(classes, box_h)
+    fits = ok & (column < len(classes)) & (row < len(classes))
+    group = np.where(fits, column * len(classes) + row, -1)
+    for g in np.unique(group[group >= 0]):  # boxes of one width class and one height class
+        ids = np.flatnonzero(group == g)
+        side_x, side_y = int(classes[g // len(classes)]), int(classes[g % len(classes)])
+        dy, dx = np.divmod(np.arange(side_x * side_y), side_x)
+        per = max(1, FRAGMENT_BATCH // (side_x * side_y))
         for k in range(0, ids.size, per):
             frags.append(_fragments(ids[k : k + per], x0, x1, y0, y1, dx, dy, coef, inv_z,
                                     width))
-    huge = np.flatnonzero(ok & (size > SIZE_CLASSES[-1]))
-    for i in huge:  # rare: one pass per very large triangle
-        side = int(size[i])
-        dy, dx = np.divmod(np.arange(side * side), side)
+    for i in np.flatnonzero(ok & ~fits):  # rare: one pass per very large triangle
+        side_x, side_y = int(box_w[i]), int(box_h[i])
+        dy, dx = np.divmod(np.arange(side_x * side_y), side_x)
         frags.append(_fragments(np.array([i]), x0, x1, y0, y1, dx, dy, coef, inv_z, width))
     face_id = np.full(height * width, -1, np.int64)
     bary = np.zeros((height * width, 3), np.float32)
@@ -145,8 +150,9 @@ def rasterize(screen: NDArray, faces: NDArray, width: int, height: int
         pix, depth, fid, b = (np.concatenate(parts) for parts in zip(*frags, strict=True))
         zbuf = np.full(height * width, np.inf, np.float32)
         np.minimum.at(zbuf, pix, depth)
-        win = depth == zbuf[pix]  # exact ties (shared edges) are equally right
-        face_id[pix[win]] = fid[win]
+        win = depth == zbuf[pix]  # exact ties (shared edges) are equally right: the
+        np.maximum.at(face_id, pix[win], fid[win])  # highest face id takes the pixel, in
+        win &= fid == face_id[pix]  # whatever order the fragments came
         bary[pix[win]] = b[win]
     return face_id.reshape(height, width), bary.reshape(height, width, 3)
 

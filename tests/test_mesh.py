@@ -384,6 +384,51 @@ def test_rasterizer_coverage_depth_and_interpolation():
     assert np.all(face_id[xs + ys < 9.9] == 1)  # the nearer triangle wins wherever it is
 
 
+def test_rasterizer_matches_a_per_pixel_search_for_thin_and_huge_triangles():
+    """Boxes of every shape (tall slivers, wide slivers, triangles larger than the largest
+    size class) against the obvious loop: every pixel centre, every triangle, the nearest
+    one covering it. Compared where the loop's decision has a margin of 1e-3 (screen edge
+    functions and depths are float32 in the rasterizer)."""
+    from kernels.rasterize import SIZE_CLASSES, rasterize
+
+    rng = np.random.default_rng(5)
+    w, h = 331, 297  # larger than the largest class, 256
+    corners = []
+    for _ in range(60):
+        x, y = rng.uniform(0, w), rng.uniform(0, h)
+        dx, dy = rng.choice([0.7, 3.0, 40.0, 300.0], 2)
+        corners.append([[x, y], [x + dx * rng.uniform(-1, 1), y + dy * rng.uniform(0.2, 1)],
+                        [x + dx * rng.uniform(-1, 1), y - dy * rng.uniform(0.2, 1)]])
+    xy = np.asarray(corners).reshape(-1, 2)
+    screen = np.column_stack([xy, rng.uniform(1.0, 3.0, len(xy))])
+    faces = np.arange(len(xy)).reshape(-1, 3)
+    sides = np.ptp(xy.reshape(-1, 3, 2), axis=1)
+    assert (sides.max(axis=1) > SIZE_CLASSES[-1]).any() and (sides[:, 0] < 2).any()
+    face_id, _ = rasterize(screen, faces, w, h)
+
+    ys, xs = np.mgrid[0:h, 0:w] + 0.5
+    best = np.full((h, w), np.inf)
+    second = np.full((h, w), np.inf)
+    want = np.full((h, w), -1)
+    margin = np.full((h, w), np.inf)
+    for i, (a, b, c) in enumerate(screen[faces]):
+        area = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+        lam = [((q[0] - p[0]) * (ys - p[1]) - (q[1] - p[1]) * (xs - p[0])) / area
+               for p, q in ((b, c), (c, a), (a, b))]
+        edge = np.minimum.reduce(lam)
+        inside = edge >= 0
+        depth = 1.0 / (lam[0] / a[2] + lam[1] / b[2] + lam[2] / c[2])
+        nearer = inside & (depth < best)
+        second = np.where(nearer, best, np.where(inside, np.minimum(second, depth), second))
+        want = np.where(nearer, i, want)
+        best = np.where(nearer, depth, best)
+        margin = np.minimum(margin, np.abs(edge) * np.abs(area) / np.hypot(*sides[i]))
+    gap = np.where(np.isinf(second), np.inf, second - np.where(np.isinf(best), 0, best))
+    clear = (margin > 1e-3) & (gap > 1e-3)
+    assert clear.mean() > 0.9 and (want[clear] >= 0).mean() > 0.3
+    np.testing.assert_array_equal(face_id[clear], want[clear])
+
+
 # --- bad input and atomic writes ------------------------------------------------------------
 
 @pytest.fixture(scope="module")

@@ -391,19 +391,20 @@ def run_dataset(desc: Descriptor, out: str | Path, force: bool = False, quiet: b
                 verbose: bool = False) -> dict[str, Any]:
     """Run the steps of ``desc`` into ``out`` that changed (all with ``force``)."""
     out = Path(out)
+    plan = plan_run(desc, out)  # every descriptor error surfaces here, before any writing
     out.mkdir(parents=True, exist_ok=True)
     with folder_lock(out):
         log = RunLog(out / LOG, desc.name, quiet, verbose)
         try:
-            return _run_locked(desc, out, force, log)
+            return _run_locked(plan, force, log)
         finally:
             log.close()
 
 
-def _run_locked(desc: Descriptor, out: Path, force: bool, log: RunLog) -> dict[str, Any]:
+def _run_locked(plan: RunPlan, force: bool, log: RunLog) -> dict[str, Any]:
+    desc, out = plan.descriptor, plan.out
     log.file.write(f"\n== {now()} dfd run {desc.path} --out {out}"
                    f"{' --force' if force else ''} (dfd {__version__})\n")
-    plan = plan_run(desc, out)
     metrics = _new_metrics(plan, read_metrics(out))
     drop_stale(plan, metrics, log)
     ctx = StepContext(plan, log, metrics)
