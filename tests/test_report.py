@@ -87,7 +87,7 @@ def test_the_index_shows_status_figures_and_times(report):
             re.finditer(r"<tr><td><a href='report/([a-z]+)\.html'>.*?</tr>", text)}
     assert set(rows) == {"tiny", "never", "broken", "huge"}
     assert "up to date" in rows["tiny"] and "µm" in rows["tiny"]
-    assert "geometric" in rows["tiny"] and "7 × 72 × 56 uint16" in rows["tiny"]
+    assert "geometric" in rows["tiny"] and "7 × 72 × 56</span>" in rows["tiny"]
     assert "not run" in rows["never"]
     assert "descriptor error" in rows["broken"] and "unknown step" in rows["broken"]
     assert "make dataset NAME=huge" in rows["huge"]

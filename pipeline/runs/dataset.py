@@ -282,8 +282,7 @@ def run_eval(ctx: StepContext) -> dict[str, Any]:
         scored[array] = _finite(figures)
         if array == "depth":
             plot_column_profile(estimate, truth, unit, ctx.out / "columns.png",
-                                title=f"{ctx.desc.name}: mean true vs estimated depth per "
-                                      "column (cf. Ban et al. Fig. 7)")
+                                title=f"{ctx.desc.name}: mean depth per column (cf. Fig. 7)")
     for array, figures in scored.items():
         ctx.metrics["eval" if array == "depth" else f"eval_{array}"] = figures
     return {"scored": sorted(scored)}

@@ -123,6 +123,16 @@ def size_text(metrics: dict[str, Any]) -> str:
     return f"{n} × {w} × {h} {size['dtype']}{' RGB' if size.get('color') else ''}"
 
 
+def size_cell(metrics: dict[str, Any]) -> str:
+    """The size on two lines: frames × W × H, then the pixel type."""
+    size = metrics.get("size")
+    if not size:
+        return "–"
+    n, h, w = size["frames"]
+    kind = f"{size['dtype']}{' RGB' if size.get('color') else ''}"
+    return f"<span class='nowrap'>{n} × {w} × {h}</span><div class='small'>{esc(kind)}</div>"
+
+
 def seconds_text(s: float) -> str:
     return f"{s:.1f} s" if s < 100 else f"{s / 60:.1f} min"
 
@@ -201,7 +211,8 @@ a{color:#1565c0;text-decoration:none}a:hover{text-decoration:underline}
 table{border-collapse:collapse;background:#fff;box-shadow:0 1px 3px #0002;border-radius:6px}
 th,td{padding:8px 10px;border-bottom:1px solid #e6e8ec;text-align:left;vertical-align:top}
 th{background:#eef1f5;font-weight:600;font-size:13px}
-td.num{text-align:right;white-space:nowrap}
+td.num{text-align:right;white-space:nowrap}.nowrap{white-space:nowrap}
+td:first-child{min-width:240px;max-width:320px}
 .bar{display:flex;width:170px;height:10px;border-radius:3px;overflow:hidden;
 background:#e6e8ec;margin:3px 0}
 .bar span{display:block;height:100%}
@@ -242,7 +253,7 @@ def index_row(entry: Entry, thumbs: dict[str, str]) -> str:
     description = entry.desc.description if entry.desc else ""
     return (f"<tr><td><a href='{PAGES}/{esc(entry.stem)}.html'><b>{esc(entry.name)}</b></a>"
             f"<div class='small'>{esc(description)}</div></td>"
-            f"<td>{method_text(m)}</td><td>{esc(size_text(m))}</td><td>{time_bar(m)}</td>"
+            f"<td>{method_text(m)}</td><td>{size_cell(m)}</td><td>{time_bar(m)}</td>"
             f"<td class='num'>{rms}</td><td class='num'>{valid}</td>"
             f"<td><span class='badge {css}'>{esc(words)}</span></td>{cells}</tr>")
 
