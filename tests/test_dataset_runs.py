@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import tifffile
 
+from pipeline.errors import InputError
 from pipeline.runs.dataset import LOCK, read_metrics
 from pipeline.runs.descriptor import load_descriptor
 from pipeline.runs.memory import PeakMemory
@@ -326,3 +327,23 @@ def test_shipped_descriptors_are_valid(path):
     desc = load_descriptor(path)
     assert desc.name == path.stem and desc.description
     assert (desc.dump is None) != (desc.recipe is None)
+
+
+def test_a_recipe_is_dfd_simulate_options_by_name():
+    """Keys are the options of `dfd simulate` (parameter or long name), values of their
+    types; lists for repeatable and two-value options."""
+    from pipeline.runs.dataset import simulate_args
+    from pipeline.runs.descriptor import check_recipe, simulate_options
+
+    options = simulate_options()
+    recipe = {"scene": "dome", "frames": 9, "shift-px": 0.5, "color": True,
+              "depth_range": [39.9, 40.1]}
+    if "focus_mm" in options:  # a repeatable option, where `dfd simulate` has one
+        recipe["focus"] = [500, 1500]
+    args = simulate_args(check_recipe(recipe, "r"))
+    assert args[:8] == ["--scene", "dome", "--frames", "9", "--shift-px", "0.5", "--color",
+                        "--depth-range"]
+    if "focus" in recipe:
+        assert args[-4:] == ["--focus", "500.0", "--focus", "1500.0"]
+    with pytest.raises(InputError, match="r.depth_range"):
+        check_recipe({"depth_range": 40.0}, "r")

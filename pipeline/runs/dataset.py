@@ -184,6 +184,9 @@ def simulate_args(recipe: dict[str, Any]) -> list[str]:
                 args.append(option.opts[0])
             elif option.secondary_opts:
                 args.append(option.secondary_opts[0])
+        elif option.multiple:
+            for v in value:
+                args += [option.opts[0], str(v)]
         else:
             args.append(option.opts[0])
             args += [str(v) for v in value] if option.nargs > 1 else [str(value)]

@@ -112,16 +112,23 @@ def resolve_source(path: Path, value: str, where: str) -> Path:
                             + (f" and {candidates[1].parent})" if len(candidates) > 1 else ")"))
 
 
-def simulate_options() -> dict[str, click.Parameter]:
-    """The options of ``dfd simulate`` a recipe may use, by parameter name.
+def simulate_options() -> dict[str, click.Option]:
+    """The options of ``dfd simulate`` a recipe may use, by parameter name and by long option
+    name (``focus`` and ``focus_mm`` both name ``--focus``).
 
     Read from the command itself, so an option added to ``dfd simulate`` (``--kind``, …) is a
     recipe key with no change here.
     """
     from pipeline.cli.simulate import simulate
 
-    return {p.name: p for p in simulate.params
-            if isinstance(p, click.Option) and p.name and p.name not in RUN_OWNED_OPTIONS}
+    options: dict[str, click.Option] = {}
+    for p in simulate.params:
+        if isinstance(p, click.Option) and p.name and p.name not in RUN_OWNED_OPTIONS:
+            options[p.name] = p
+            for opt in p.opts:
+                if opt.startswith("--"):
+                    options.setdefault(opt[2:].replace("-", "_"), p)
+    return options
 
 
 def check_recipe(recipe: Any, where: str) -> dict[str, Any]:
@@ -137,10 +144,15 @@ def check_recipe(recipe: Any, where: str) -> dict[str, Any]:
             raise InputError(f"{where}.{key}", "not an option of `dfd simulate` (known: "
                                                f"{', '.join(sorted(options))})")
         option = options[name]
+        name = option.name or name
         try:
             if option.is_flag:
                 if not isinstance(value, bool):
                     raise click.BadParameter(f"expected true or false, got {value!r}")
+            elif option.multiple:
+                if not isinstance(value, list):
+                    raise click.BadParameter("expected a list (the option may be repeated)")
+                value = [option.type.convert(v, option, None) for v in value]
             elif option.nargs > 1:
                 if not isinstance(value, list) or len(value) != option.nargs:
                     raise click.BadParameter(f"expected a list of {option.nargs} values")

@@ -73,8 +73,8 @@ class Entry:
         if self.error:
             return "bad", f"descriptor error: {self.error}"
         if not self.metrics:
-            return "none", "not run" + ("" if self.default_set else " (large: `make dataset "
-                                                                     f"NAME={self.stem}`)")
+            return "none", "not run" + ("" if self.default_set else " (large: make dataset "
+                                                                     f"NAME={self.stem})")
         if last.get("status") == "failed":
             return "bad", f"failed at {last.get('failed_step')}: {last.get('error', '')}"
         if self.pending:
@@ -109,7 +109,7 @@ def depth_figure(value: float | None, unit: str | None) -> str:
     if value is None:
         return "–"
     if unit == "mm":
-        return f"{value * 1000:.2f} µm"
+        return f"{value * 1000:.2f} µm" if abs(value) < 1 else f"{value:.4g} mm"
     if unit == "um":
         return f"{value:.3f} µm"
     return f"{value:.3g} {unit or ''}".strip()
