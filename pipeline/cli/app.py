@@ -25,6 +25,8 @@ from pipeline.cli.ingest import ingest
 from pipeline.cli.mesh import mesh
 from pipeline.cli.plan import plan
 from pipeline.cli.register import register
+from pipeline.cli.report import report
+from pipeline.cli.run import run
 from pipeline.cli.simulate import simulate
 from pipeline.errors import InputError
 
@@ -36,7 +38,7 @@ def cli() -> None:
 
 
 for command in (ingest, depth, export, simulate, evaluate, demo, mesh, register, aif, backends,
-                bench, plan, fuse):
+                bench, plan, fuse, run, report):
     cli.add_command(command)
 
 

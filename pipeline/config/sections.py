@@ -296,10 +296,14 @@ class DffConfig(FocusParams):
 class AifConfig(AifParams):
     """``[aif]``: ``dfd aif`` (:mod:`kernels.aif`, seed 004)."""
 
+    method: str = "sr"
     input: str | None = None  # frames | registered | auto; default: as [depth] input
     blend_sigma: float = 1.5
 
+    METHODS: ClassVar[tuple[str, ...]] = ("sr", "pick", "argmax")
+
     def __post_init__(self) -> None:
+        _one_of(self.method, "method", self.METHODS)
         super().__post_init__()
         if self.input is not None:
             _one_of(self.input, "input", DepthConfig.INPUTS)
