@@ -52,6 +52,19 @@ def write_manifest(dump: Path, m: dict) -> None:
     (dump / "acquisition.json").write_text(json.dumps(m))
 
 
+def assert_no_unfinished_runs(store: Path) -> None:
+    """After a finished command, ``_staging`` holds only the writer lock (and its group)."""
+    left = sorted(p.name for p in (store / "_staging").iterdir()) \
+        if (store / "_staging").exists() else []
+    assert set(left) <= {"lock", "zarr.json"}, left
+
+
+def staged_tiles(store: Path, stage: str = "depth") -> Path:
+    """The ``tiles`` folder of the (one) unfinished run of ``stage``; it may not exist yet."""
+    runs = sorted((store / "_staging").glob(f"{stage}-*"))
+    return (runs[0] if runs else store / "_staging" / f"{stage}-pending") / "tiles"
+
+
 def write_frames(folder: Path, frames: list[np.ndarray], pattern: str = "img_{}.tif") -> None:
     folder.mkdir(parents=True, exist_ok=True)
     for k, f in enumerate(frames):

@@ -11,7 +11,7 @@ from scipy import ndimage
 from kernels import aif
 from pipeline.simulate.focus_stack import SimulationSpec, simulate
 from pipeline.store.layout import open_store
-from tests.conftest import run_cli
+from tests.conftest import assert_no_unfinished_runs, run_cli
 
 
 def _texture(shape, seed=0):
@@ -152,7 +152,7 @@ def test_dfd_aif_methods_on_a_colour_stack(colour_dump, tmp_path, capsys):
         assert ("aif_index" in g) == (method != "sr")
         scores[method] = _psnr(out / 65535.0, truth)
     assert scores["sr"] > scores["argmax"]
-    assert not (store / "_staging").exists()
+    assert_no_unfinished_runs(store)
     png = tmp_path / "aif.png"
     assert run_cli("export", store, "--array", "aif", "--out", png) == 0
     from PIL import Image

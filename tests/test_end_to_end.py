@@ -13,7 +13,7 @@ from pipeline.simulate.focus_stack import SimulationSpec, simulate
 from pipeline.stages.depth import run_depth
 from pipeline.store.ingest import ingest
 from pipeline.store.layout import open_store
-from tests.conftest import run_cli
+from tests.conftest import assert_no_unfinished_runs, run_cli
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +33,7 @@ def test_depth_eval_export(depth_store, small_dump, tmp_path, capsys):
     assert g["pairs/depth"].shape == (9 - 3, 80, 96)  # default K = round(0.35·9) = 3
     assert g.attrs["dfd"]["arrays"]["depth"]["method"] == "geometric"
     assert g["depth"].attrs["dfd"]["complete"]
-    assert not (depth_store / "_staging").exists()
+    assert_no_unfinished_runs(depth_store)
 
     capsys.readouterr()
     assert run_cli("eval", depth_store, "--gt", small_dump / "ground_truth_depth.npy",

@@ -5,6 +5,7 @@ textures, previews, bad input and atomic writes."""
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -189,7 +190,8 @@ def test_obj_with_texture_reads_back(textured, tmp_path):
     assert np.array_equal(o["f"][:, :, 0], o["f"][:, :, 2])
     mtl = plain.read_mtl(tmp_path / o["mtllib"])
     texture_file = tmp_path / mtl["map_Kd"]
-    assert mtl.get("newmtl") == o["usemtl"] and texture_file.name == "m_texture.png"
+    assert mtl.get("newmtl") == o["usemtl"]
+    assert re.fullmatch(r"m_texture-[0-9a-f]{8}\.png", texture_file.name), texture_file.name
     from PIL import Image
 
     tex = np.asarray(Image.open(texture_file))

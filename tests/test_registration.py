@@ -14,7 +14,7 @@ from scipy import ndimage
 from kernels import registration as rg
 from pipeline.simulate.focus_stack import SimulationSpec, simulate
 from pipeline.store.layout import open_store
-from tests.conftest import run_cli
+from tests.conftest import assert_no_unfinished_runs, run_cli
 
 
 def _texture(shape, seed=0):
@@ -146,7 +146,7 @@ def test_rendered_stack_registers_to_a_tenth_of_a_pixel(moving_dump, tmp_path, c
     attrs = reg.attrs["dfd"]
     assert reg.dtype == g["frames"].dtype and reg.shape[0] == 21
     assert attrs["complete"] and attrs["reference_frame"] == 10 and attrs["model"] == "scale"
-    assert not (store / "_staging").exists()
+    assert_no_unfinished_runs(store)
     truth, shape = _true_transforms(moving_dump)
     y0, x0 = attrs["crop"]
     _, hh, ww = reg.shape

@@ -21,6 +21,7 @@ from pipeline.simulate.focus_stack import SimulationSpec, simulate
 from pipeline.stages.depth import run_depth
 from pipeline.store.ingest import ingest
 from pipeline.store.layout import StagedOutputs, open_store
+from tests.conftest import assert_no_unfinished_runs, staged_tiles
 
 NAMES = ("depth", "confidence", "pairs/delta_sigma", "pairs/confidence")
 # Scheduling is what is tested here: the slow reference backend keeps runs long enough to be
@@ -107,11 +108,11 @@ def _depth_cli(store: Path, *extra: str) -> list[str]:
 def test_resume_after_kill_recomputes_only_missing_tiles(tiled, tmp_path):
     store, reference = tiled
     store = _fresh(store, tmp_path)
-    tiles = store / "_staging" / "depth" / "tiles"
     proc = subprocess.Popen(_depth_cli(store))
     deadline = time.time() + 120
-    while time.time() < deadline and len(list(tiles.glob("*.done"))) < 5:
+    while time.time() < deadline and len(list(staged_tiles(store).glob("*.done"))) < 5:
         time.sleep(0.05)
+    tiles = staged_tiles(store)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     done_before = {p.name for p in tiles.glob("*.done")}
@@ -122,7 +123,7 @@ def test_resume_after_kill_recomputes_only_missing_tiles(tiled, tmp_path):
     result = subprocess.run(_depth_cli(store, "--resume"), capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     _assert_same(store, reference)
-    assert not (store / "_staging").exists()
+    assert_no_unfinished_runs(store)
 
 
 @pytest.mark.cluster
@@ -136,12 +137,11 @@ def test_local_cluster_survives_a_killed_worker(tiled, tmp_path):
     cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                            dashboard_address=None, scheduler_port=0)
     try:
-        tiles = store / "_staging" / "depth" / "tiles"
         killed = threading.Event()
 
         def kill_one_worker() -> None:
             deadline = time.time() + 120
-            while time.time() < deadline and len(list(tiles.glob("*.done"))) < 3:
+            while time.time() < deadline and len(list(staged_tiles(store).glob("*.done"))) < 3:
                 time.sleep(0.05)
             nanny = next(iter(cluster.workers.values()))
             os.kill(nanny.process.process.pid, signal.SIGKILL)
@@ -160,11 +160,28 @@ def test_local_cluster_survives_a_killed_worker(tiled, tmp_path):
 
 
 def test_two_runs_on_one_store_are_refused(tiled, tmp_path):
+    """The second writer exits 2 naming the first (one lock per store, every stage)."""
     from pipeline.errors import InputError
     from pipeline.store.layout import OutputSpec
 
     store = _fresh(tiled[0], tmp_path)
-    first = StagedOutputs(store, "depth", [OutputSpec("x", (144, 160))], 48, {}, False)
-    with pytest.raises(InputError, match="another `depth` run"):
-        StagedOutputs(store, "depth", [OutputSpec("x", (144, 160))], 48, {}, True)
-    first._release_lock()
+    holder = subprocess.Popen([sys.executable, "-c", HOLD_LOCK, str(store), "dfd depth"],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        for stage in ("depth", "aif"):
+            with pytest.raises(InputError, match=rf"`dfd depth` \(pid {holder.pid}"):
+                StagedOutputs(store, stage, [OutputSpec("x", (144, 160))], 48, {}, False)
+    finally:
+        holder.kill()
+        holder.wait()
+    StagedOutputs(store, "depth", [OutputSpec("x", (144, 160))], 48, {}, False).close()
+
+
+HOLD_LOCK = """
+import sys, time
+from pipeline.store.layout import writing
+with writing(sys.argv[1], sys.argv[2]):
+    print("locked", flush=True)
+    time.sleep(600)
+"""

@@ -24,7 +24,7 @@ from pipeline.cli.ingest import ingest
 from pipeline.cli.mesh import mesh
 from pipeline.cli.register import register
 from pipeline.cli.simulate import simulate
-from pipeline.errors import InputError
+from pipeline.errors import InputError, environment_error
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -46,8 +46,15 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as e:
         print(f"dfd: error: {e.where}: {e.message}", file=sys.stderr)
         return 2
-    except BackendUnavailable as e:
-        print(f"dfd: error: --backend: {e}", file=sys.stderr)
+    except BackendUnavailable as e:  # stages name the option; this is the fallback
+        print(f"dfd: error: backend: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        known = environment_error(e)
+        if known is None:
+            report_internal_error(e)
+            return 1
+        print(f"dfd: error: {known.where}: {known.message}", file=sys.stderr)
         return 2
     except click.exceptions.ClickException as e:
         print(f"dfd: error: {e.format_message().splitlines()[0]}", file=sys.stderr)
@@ -57,10 +64,15 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except click.exceptions.Exit as e:
         return int(e.exit_code)
-    except Exception:
-        print("dfd: internal error (please report):", file=sys.stderr)
-        traceback.print_exc()
+    except Exception as e:
+        report_internal_error(e)
         return 1
+
+
+def report_internal_error(e: BaseException) -> None:
+    """Report a bug: the traceback, to be reported."""
+    print("dfd: internal error (please report):", file=sys.stderr)
+    traceback.print_exception(e)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import click
@@ -19,15 +18,23 @@ def evaluate(store: Path, gt: Path, name: str, plot: Path | None) -> None:
     """Print RMS (Eq. 39), MAE and valid fraction as JSON."""
     import numpy as np
 
-    from pipeline.stages.evaluate import depth_metrics, load_ground_truth, plot_column_profile
-    from pipeline.store.layout import dfd_attrs, open_store, require_array
+    from pipeline.stages.evaluate import (
+        depth_metrics,
+        json_metrics,
+        load_ground_truth,
+        plot_column_profile,
+    )
+    from pipeline.store.atomic import check_output_file
+    from pipeline.store.layout import dfd_attrs, open_store, read_array, require_array
 
+    if plot is not None:
+        check_output_file(plot)
     group = open_store(store)
-    arr = require_array(group, name)
-    estimate = np.asarray(arr[...], dtype=np.float64)
-    truth = load_ground_truth(gt, estimate.shape, arr.attrs.get("dfd", {}).get("crop"))
+    crop = require_array(group, name).attrs.get("dfd", {}).get("crop")
+    estimate = np.asarray(read_array(group, name), dtype=np.float64)
+    truth = load_ground_truth(gt, estimate.shape, crop)
     metrics = depth_metrics(estimate, truth)
     metrics["unit"] = dfd_attrs(group).get("depth_unit")
     if plot is not None:
         plot_column_profile(estimate, truth, metrics["unit"], plot)
-    click.echo(json.dumps(metrics))
+    click.echo(json_metrics(metrics))

@@ -17,14 +17,14 @@ from pipeline.errors import InputError
 @click.option("--index", type=int, default=None, help="Plane of a 3-D array (e.g. a pair).")
 def export(store: Path, name: str, out: Path, index: int | None) -> None:
     """Write one array to .npy, .tif or .png (depth PNGs get a colour map and legend)."""
-    import numpy as np
 
-    from pipeline.stages.export import write_array
-    from pipeline.store.layout import dfd_attrs, open_store, require_array
+    from pipeline.stages.export import check_export_path, write_array
+    from pipeline.store.layout import dfd_attrs, open_store, read_array, require_array
 
+    check_export_path(out)
     group = open_store(store)
     arr = require_array(group, name)
-    data = np.asarray(arr[...] if index is None else _plane(arr, index, name))
+    data = read_array(group, name, Ellipsis if index is None else _plane(arr, index, name))
     leaf = name.split("/")[-1]
     depth_like = leaf in ("depth", "delta_sigma", "aif_index")
     unit = dfd_attrs(group).get("depth_unit") if leaf == "depth" else (
@@ -34,9 +34,9 @@ def export(store: Path, name: str, out: Path, index: int | None) -> None:
     click.echo(f"export: {name} → {out}", err=True)
 
 
-def _plane(arr: Any, index: int, name: str) -> Any:
+def _plane(arr: Any, index: int, name: str) -> int:
     if arr.ndim != 3:
         raise InputError("--index", f"{name} is {arr.ndim}-D; --index needs a 3-D array")
     if not 0 <= index < arr.shape[0]:
         raise InputError("--index", f"must be in [0, {arr.shape[0] - 1}]")
-    return arr[index]
+    return index

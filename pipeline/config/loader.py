@@ -173,6 +173,7 @@ def build_config(layers: Sequence[Layer]) -> PipelineConfig:
     for layer in layers:
         _check_known(layer)
     sections = {}
+    sources: dict[tuple[str, str], str] = {}
     for section, section_type in SECTIONS.items():
         names = _field_names(section_type)
         hints = get_type_hints(section_type)
@@ -190,7 +191,14 @@ def build_config(layers: Sequence[Layer]) -> PipelineConfig:
             where = origin[e.key].where(section, e.key) if e.key in origin else \
                 f"{section}.{e.key}"
             raise InputError(where, e.message) from None
-    return PipelineConfig(**sections)
+        sources.update({(section, key): layer.where(section, key)
+                        for key, layer in origin.items() if layer.label != DEFAULT_PRESET})
+    config = PipelineConfig(**sections)
+    object.__setattr__(config, "_sources", sources)  # read by PipelineConfig.source_of
+    return config
+
+
+DEFAULT_PRESET = str(CONFIG_DIR / "pipeline" / "default.toml")
 
 
 def default_layer() -> Layer:

@@ -378,3 +378,10 @@ class PipelineConfig:
     register: RegisterConfig = field(default_factory=RegisterConfig)
     dff: DffConfig = field(default_factory=DffConfig)
     aif: AifConfig = field(default_factory=AifConfig)
+
+    def source_of(self, section: str, key: str) -> str:
+        """Where the value of ``section.key`` came from, as the user typed it: ``--device
+        (depth.device)``, ``DFD_BACKEND (depth.backend)``, ``my.toml: depth.backend``; the
+        key itself for a default. The loader records it (:func:`pipeline.config.build_config`).
+        """
+        return self.__dict__.get("_sources", {}).get((section, key), f"{section}.{key}")

@@ -8,14 +8,21 @@
 
 Tile tasks are idempotent (a tile is recomputed and rewritten whole), so retries are safe.
 Kernel threads default to the cores left per worker thread, so workers × threads ≤ cores.
+Worker processes this run starts (``processes``, ``local_cluster``) die with it
+(:func:`die_with_parent`); and a worker that outlives its run anyway writes nothing, because
+every tile write first checks that the run still holds the store
+(:class:`pipeline.store.layout.StagedOutputs`).
 """
 
 from __future__ import annotations
 
 import os
+import sys
+import time
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import dask
@@ -72,6 +79,31 @@ class Scheduling:
         return max(1, available_cores() // concurrent)
 
 
+def die_with_parent(parent: int) -> None:
+    """Make this worker process die when ``parent`` (the process that started it) does.
+
+    Linux: the parent-death signal, ``prctl(PR_SET_PDEATHSIG, SIGKILL)``; elsewhere a daemon
+    thread that watches the parent's id. A parent already gone ends the process at once.
+    """
+    import signal
+
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1: SET_PDEATHSIG
+    else:  # pragma: no cover - not Linux
+        import threading
+
+        def watch() -> None:
+            while os.getppid() == parent:
+                time.sleep(0.5)
+            os._exit(1)
+
+        threading.Thread(target=watch, daemon=True).start()
+    if os.getppid() != parent:
+        os._exit(1)
+
+
 class _TaskProgress(Callback):
     """Advance a :class:`Progress` each time a tile task finishes (local schedulers)."""
 
@@ -109,9 +141,11 @@ def run_tasks(
         return _run_distributed(task, items, scheduling, progress, setup)
     wrapped = _WithSetup(task, setup)
     delayed = [dask.delayed(wrapped, pure=False)(item) for item in items]
+    extra = ({"initializer": partial(die_with_parent, os.getpid())}
+             if scheduling.scheduler == "processes" else {})
     with _TaskProgress(progress, {d.key for d in delayed}):
         return list(dask.compute(*delayed, scheduler=scheduling.scheduler,
-                                 num_workers=scheduling.workers))
+                                 num_workers=scheduling.workers, **extra))
 
 
 @dataclass(frozen=True)
@@ -134,10 +168,14 @@ def _run_distributed(task: Callable[[Any], Any], items: Sequence[Any], schedulin
     from distributed import Client, LocalCluster, as_completed
     from distributed.diagnostics.plugin import WorkerPlugin
 
+    parent = None if (scheduling.address or scheduling.scheduler_file) else os.getpid()
+
     class KernelSetup(WorkerPlugin):
         name = "dfd-kernel-setup"
 
         def setup(self, worker: Any) -> None:
+            if parent is not None and os.getppid() == parent:  # a LocalCluster of this run
+                die_with_parent(parent)
             if setup is not None:
                 setup()
 

@@ -8,12 +8,13 @@ are approximated), optionally shifts and magnifies it, adds shot and read noise,
 Written beside the frames: ``acquisition.json`` (CONTRACT.md §1), ``ground_truth_depth.npy``
 (depth in the manifest's unit, in the reference frame's pixel grid), ``ground_truth_aif.npy``
 (the sharp texture) and ``ground_truth.json`` (scene parameters and per-frame transforms).
+The dump is written whole and renamed into place (:class:`~pipeline.store.replacement.
+FolderWriter`); ``--overwrite`` replaces only a dump this command wrote, never another folder.
 """
 
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,23 @@ from pipeline.config import load_optics_preset
 from pipeline.errors import InputError, optics_errors
 from pipeline.progress import Progress
 from pipeline.simulate.scenes import height_map, load_texture, mirror_mosaic
+from pipeline.store.replacement import FolderKind, FolderWriter
+
+
+def _is_rendered_dump(path: Path) -> bool:
+    """A complete dump written by ``dfd simulate``: its manifest says so, its truth is there."""
+    try:
+        manifest = json.loads((path / "acquisition.json").read_bytes()[: 64 * 2**20])
+    except (OSError, ValueError):
+        return False
+    return (isinstance(manifest, dict) and "simulated" in manifest
+            and (path / "ground_truth.json").is_file())
+
+
+RENDERED_DUMP = FolderKind(
+    "dump written by dfd simulate", ".dfd-lock", "acquisition.json",
+    is_ours=lambda p: _is_rendered_dump(p) or (p / ".dfd-lock").is_file(),
+    is_complete=_is_rendered_dump)
 
 
 @dataclass
@@ -120,8 +138,17 @@ def simulate(spec: SimulationSpec, out: str | Path, overwrite: bool = False,
     """
     _validate(spec)
     out = Path(out)
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise InputError(str(out), "exists and is not empty; pass --overwrite to replace it")
+    texture_file = [Path(spec.texture)] if Path(spec.texture).is_file() else []
+    writer = FolderWriter(out, RENDERED_DUMP, overwrite, "dfd simulate", texture_file)
+    try:
+        _render(spec, writer.partial, quiet)
+    except BaseException:
+        writer.abandon()
+        raise
+    return writer.commit()
+
+
+def _render(spec: SimulationSpec, partial: Path, quiet: bool) -> None:
     rng = np.random.default_rng(spec.seed)
     full_shape = (spec.height, spec.width)
     shape = (-(-spec.height // spec.mosaic), -(-spec.width // spec.mosaic))
@@ -137,36 +164,24 @@ def simulate(spec: SimulationSpec, out: str | Path, overwrite: bool = False,
         transforms.append({"shift": list(shift),
                            "scale": float((1 + spec.magnification_step) ** (k - ref))})
 
-    partial = out.with_name(out.name + ".partial")
-    if partial.exists():
-        shutil.rmtree(partial)
-    partial.mkdir(parents=True)
     full = float(np.iinfo(spec.dtype).max)
     progress = Progress("simulate", spec.frames, "frames", quiet)
-    try:
-        for k in range(spec.frames):
-            img = defocus(sharp, sweep.sigma(depth, k))
-            t = transforms[k]
-            if t["shift"] != [0.0, 0.0] or t["scale"] != 1.0:
-                img = similarity_warp(img, tuple(t["shift"]), t["scale"])
-            img = sensor_noise(img, rng, spec.full_well, spec.read_noise)
-            pixels = grow(np.clip(np.rint(img * full), 0, full).astype(spec.dtype))
-            tifffile.imwrite(partial / f"frame_{k:03d}.tif", pixels,
-                             photometric="rgb" if spec.color else "minisblack")
-            progress.advance()
-        manifest = {"format": "dfd-acquisition/1", **manifest,
-                    "simulated": {"scene": spec.scene, "texture": spec.texture,
-                                  "seed": spec.seed}}
-        (partial / "acquisition.json").write_text(json.dumps(manifest, indent=2))
-        np.save(partial / "ground_truth_depth.npy", grow(depth.astype(np.float32)))
-        np.save(partial / "ground_truth_aif.npy", grow(sharp.astype(np.float32)))
-        truth = {"spec": asdict(spec), "reference_frame": ref, "transforms": transforms,
-                 "depth_unit": "mm" if spec.sweep == "image_distance" else spec.z_unit}
-        (partial / "ground_truth.json").write_text(json.dumps(truth, indent=2))
-    except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)
-        raise
-    if out.exists():
-        shutil.rmtree(out)
-    partial.rename(out)
-    return out
+    for k in range(spec.frames):
+        img = defocus(sharp, sweep.sigma(depth, k))
+        t = transforms[k]
+        if t["shift"] != [0.0, 0.0] or t["scale"] != 1.0:
+            img = similarity_warp(img, tuple(t["shift"]), t["scale"])
+        img = sensor_noise(img, rng, spec.full_well, spec.read_noise)
+        pixels = grow(np.clip(np.rint(img * full), 0, full).astype(spec.dtype))
+        tifffile.imwrite(partial / f"frame_{k:03d}.tif", pixels,
+                         photometric="rgb" if spec.color else "minisblack")
+        progress.advance()
+    manifest = {"format": "dfd-acquisition/1", **manifest,
+                "simulated": {"scene": spec.scene, "texture": spec.texture,
+                              "seed": spec.seed}}
+    (partial / "acquisition.json").write_text(json.dumps(manifest, indent=2))
+    np.save(partial / "ground_truth_depth.npy", grow(depth.astype(np.float32)))
+    np.save(partial / "ground_truth_aif.npy", grow(sharp.astype(np.float32)))
+    truth = {"spec": asdict(spec), "reference_frame": ref, "transforms": transforms,
+             "depth_unit": "mm" if spec.sweep == "image_distance" else spec.z_unit}
+    (partial / "ground_truth.json").write_text(json.dumps(truth, indent=2))

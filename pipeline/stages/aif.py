@@ -10,14 +10,14 @@ frame each pixel came from. Methods (:mod:`kernels.aif`):
 - ``pick``: each pixel from the frame at its depth-from-focus index, blended at seams;
 - ``argmax``: the plain per-pixel pick of the frame with the largest Laplacian energy.
 
-The output goes through ``_staging/aif`` and is moved into place when complete. The stage
-works on the whole stack in memory (float32 luminance, colour, and their wavelet
+The output goes through ``_staging/aif-<generation>`` and is published in one step when
+complete (an ``aif_index`` from an earlier ``pick`` or ``argmax`` run is dropped with it). The
+stage works on the whole stack in memory (float32 luminance, colour, and their wavelet
 coefficients), not tile by tile.
 """
 
 from __future__ import annotations
 
-import shutil
 import time
 from dataclasses import asdict
 from datetime import UTC, datetime
@@ -38,10 +38,10 @@ from pipeline.stages.depth import input_array, input_provenance
 from pipeline.store.layout import (
     OutputSpec,
     StagedOutputs,
-    dfd_attrs,
     open_store,
     stack_manifest,
-    update_dfd_attrs,
+    store_array,
+    writing,
 )
 from pipeline.store.manifest import FocusSweep
 
@@ -62,6 +62,12 @@ def run_aif(store: str | Path, config: PipelineConfig, method: str = "sr",
         raise InputError("--method", f"unknown all-in-focus method {method!r} "
                                      f"(known: {', '.join(METHODS)})")
     store = Path(store)
+    open_store(store)
+    with writing(store, "dfd aif"):
+        return _run_aif(store, config, method, quiet)
+
+
+def _run_aif(store: Path, config: PipelineConfig, method: str, quiet: bool) -> dict[str, Any]:
     group = open_store(store)
     params, blend = config.aif.params(), config.aif.blend_sigma
     source = input_array(group, config.aif.input or config.depth.input)
@@ -72,8 +78,9 @@ def run_aif(store: str | Path, config: PipelineConfig, method: str = "sr",
     raw = np.asarray(frames[...])
     scale = np.float32(intensity_scale(raw.dtype))
     lum = raw.astype(np.float32) * scale
-    color = (np.asarray(group[color_name][...]).astype(np.float32) * scale
-             if color_name in group else None)
+    color_array = store_array(group, color_name)
+    color = (np.asarray(color_array[...]).astype(np.float32) * scale
+             if color_array is not None else None)
     index = None
     threads = config.depth.threads
     if method == "sr":
@@ -113,12 +120,7 @@ def run_aif(store: str | Path, config: PipelineConfig, method: str = "sr",
                        {"blend_sigma": blend} if method == "pick" else {"radius": 2}),
         **input_provenance(group, source),
     }
-    group = staged.finalize(1, provenance)
-    if index is None and "aif_index" in group:  # a stale index from an earlier method
-        shutil.rmtree(store / "aif_index")
-        arrays = dict(dfd_attrs(group).get("arrays", {}))
-        arrays.pop("aif_index", None)
-        update_dfd_attrs(group, arrays=arrays)
+    staged.finalize(1, provenance)
     progress.advance()
     return {"store": str(store), "method": method, "shape": list(out.shape),
             "seconds": time.perf_counter() - start, "input": source}

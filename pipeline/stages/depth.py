@@ -29,7 +29,13 @@ from pipeline.methods.base import StackContext
 from pipeline.progress import Progress
 from pipeline.scheduling.schedulers import Scheduling, run_tasks
 from pipeline.scheduling.tiles import TileGrid
-from pipeline.store.layout import STAGING, StagedOutputs, open_store, stack_manifest
+from pipeline.store.layout import (
+    StagedOutputs,
+    open_store,
+    stack_manifest,
+    store_array,
+    writing,
+)
 
 
 @cache
@@ -40,10 +46,11 @@ def _frames(store: str, name: str = "frames") -> zarr.Array:
 
 def input_array(group: zarr.Group, choice: str = "auto") -> str:
     """``registered`` when present (or asked for), else ``frames``."""
-    if choice == "registered" and "registered" not in group:
+    registered = store_array(group, "registered") is not None
+    if choice == "registered" and not registered:
         raise InputError("registered", "no such array in the store; run `dfd register` first")
     if choice == "auto":
-        return "registered" if "registered" in group else "frames"
+        return "registered" if registered else "frames"
     return choice
 
 
@@ -66,16 +73,18 @@ class BackendSetup:
         get_backend(self.backend).describe()
 
 
-def start_backend(spec: BackendSpec, scheduling: Scheduling) -> BackendSpec:
+def start_backend(spec: BackendSpec, scheduling: Scheduling, where: str = "backend"
+                  ) -> BackendSpec:
     """The backend a run uses, started here: ``auto`` resolved, kernel threads set.
 
-    A backend or device that cannot start is an InputError: the user asked for it.
+    A backend or device that cannot start is an InputError naming ``where`` the user asked
+    for it (``--device``, ``DFD_BACKEND``, a config file).
     """
     try:
         backend = get_backend(spec)
         backend.describe()
     except BackendUnavailable as e:
-        raise InputError("--device" if spec.device else "backend", str(e)) from None
+        raise InputError(where, str(e)) from None
     threads = scheduling.kernel_threads(spec.threads, backend.serialised)
     return backend.spec.with_threads(threads)
 
@@ -105,12 +114,25 @@ def run_depth(
     resume: bool = False,
     quiet: bool = False,
 ) -> dict[str, Any]:
-    """Compute ``depth`` and ``confidence`` (and the method's intermediates) for a store."""
+    """Compute ``depth`` and ``confidence`` (and the method's intermediates) for a store.
+
+    The store's writer lock is held from the start, so no other command can replace or write
+    it while the run plans, computes and publishes.
+    """
     store = Path(store)
+    open_store(store)  # a missing or foreign store is reported before anything is locked
+    with writing(store, "dfd depth"):
+        return _run_depth(store, config, resume, quiet)
+
+
+def _run_depth(store: Path, config: PipelineConfig, resume: bool, quiet: bool
+               ) -> dict[str, Any]:
     group = open_store(store)
     manifest = stack_manifest(group)
     scheduling = Scheduling.from_config(config.schedule)
-    backend = start_backend(config.depth.backend_spec(), scheduling)
+    key = "device" if config.depth.device else "backend"
+    backend = start_backend(config.depth.backend_spec(), scheduling,
+                            config.source_of("depth", key))
     source = input_array(group, config.depth.input)
     frames = group[source]
     name = config.depth.method
@@ -126,17 +148,22 @@ def run_depth(
                 "backend": backend.name, "shape": [h, w], "tile": plan.tile or chunk,
                 **grid_info}
     progress = Progress("depth", 0, quiet=quiet)
-    if not resume and (store / STAGING / "depth").exists():
+    if not resume and StagedOutputs.unfinished(store, "depth"):
         progress.note("discarding an unfinished run (pass --resume to finish it instead)")
-    staged = StagedOutputs(store, "depth", plan.outputs, chunk, _jsonable(run_info), resume)
+    staged = StagedOutputs(store, "depth", plan.outputs, chunk, _jsonable(run_info), resume,
+                           progress.note)
     done = staged.done_tiles()
     todo = [t.index for t in grid if t.index not in done]
     progress.total = len(todo)
     if done:
         progress.note(f"resuming: {len(done)} of {len(grid)} tiles already done")
     start = time.perf_counter()
-    run_tasks(TileJob(str(store), source, grid, plan, staged), todo, scheduling, progress,
-              setup=BackendSetup(backend))
+    try:
+        run_tasks(TileJob(str(store), source, grid, plan, staged), todo, scheduling, progress,
+                  setup=BackendSetup(backend))
+    except BaseException:
+        staged.close()  # the unfinished run stays for --resume
+        raise
     elapsed = time.perf_counter() - start
     provenance = {
         "method": method.name, "backend": backend.name, "version": __version__,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -17,11 +19,22 @@ def load_ground_truth(path: str | Path, shape: tuple[int, int],
     ``crop`` (``[y0, x0]``, recorded by ``dfd register`` in the provenance of later arrays)."""
     path = Path(path)
     try:
-        gt = np.load(path)
+        gt = np.load(path, allow_pickle=False)
     except FileNotFoundError:
         raise InputError(str(path), "ground truth not found") from None
+    except IsADirectoryError:
+        raise InputError(str(path), "is a directory, not a .npy array") from None
     except Exception as e:
         raise InputError(str(path), f"not a .npy array ({e})") from None
+    if not isinstance(gt, np.ndarray):  # an .npz archive
+        gt.close()
+        raise InputError(str(path), "is an .npz archive; give one depth map as a .npy array")
+    if gt.dtype.kind not in "biuf":
+        raise InputError(str(path), f"holds {gt.dtype} values; ground-truth depth must be "
+                                    "numbers")
+    if gt.ndim not in (2, 3) or (gt.ndim == 3 and gt.shape[2] != 1):
+        raise InputError(str(path), f"shape {gt.shape}: ground-truth depth is one 2-D map")
+    gt = gt.reshape(gt.shape[:2])
     if gt.shape[:2] != tuple(shape) and crop is not None:
         y0, x0 = (int(v) for v in crop)
         if gt.shape[0] >= y0 + shape[0] and gt.shape[1] >= x0 + shape[1]:
@@ -53,6 +66,12 @@ def depth_metrics(estimate: NDArray, truth: NDArray) -> dict[str, Any]:
         "truth_range": span,
         "rms_of_range": rms / span if span > 0 else float("nan"),
     }
+
+
+def json_metrics(metrics: dict[str, Any]) -> str:
+    """Metrics as JSON; a value with no estimate to measure (NaN, ±Inf) is ``null``."""
+    return json.dumps({k: None if isinstance(v, float) and not math.isfinite(v) else v
+                       for k, v in metrics.items()})
 
 
 def column_profile(

@@ -12,20 +12,40 @@ import numpy as np
 import tifffile
 from numpy.typing import NDArray
 
-from pipeline.errors import InputError
+from pipeline.errors import InputError, environment_error
+from pipeline.store.atomic import check_output_file, hidden_partial
 
 SUFFIXES = (".npy", ".tif", ".tiff", ".png")
 NAN_RGB = (64, 64, 64)
 
 
-def write_array(data: NDArray, out: Path, label: str, unit: str | None,
-                colormap: str | None) -> None:
-    """Write ``data`` by suffix, through a temporary file renamed into place."""
+def check_export_path(out: Path) -> None:
+    """Before reading anything: a file name with a known suffix, in a folder we can write."""
     suffix = out.suffix.lower()
     if suffix not in SUFFIXES:
         raise InputError(str(out), f"unknown format {suffix!r} (use {', '.join(SUFFIXES)})")
+    check_output_file(out)
+
+
+def write_array(data: NDArray, out: Path, label: str, unit: str | None,
+                colormap: str | None) -> None:
+    """Write ``data`` by suffix, through a temporary file renamed into place.
+
+    A full disk or a folder that cannot be written is an InputError naming ``out``; the old
+    file, if any, is left as it was.
+    """
+    check_export_path(out)
+    suffix = out.suffix.lower()
+    try:
+        _write(data, out, suffix, label, unit, colormap)
+    except OSError as e:
+        raise environment_error(e, str(out), "nothing was written") or e from None
+
+
+def _write(data: NDArray, out: Path, suffix: str, label: str, unit: str | None,
+           colormap: str | None) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.partial{suffix}")
+    tmp = hidden_partial(out)
     try:
         if suffix == ".npy":
             np.save(tmp, data)

@@ -41,13 +41,19 @@ from pipeline.config import PipelineConfig
 from pipeline.errors import InputError
 from pipeline.methods.base import intensity_scale
 from pipeline.progress import Progress
-from pipeline.store.layout import OutputSpec, StagedOutputs, open_store
+from pipeline.store.layout import OutputSpec, StagedOutputs, open_store, store_array, writing
 
 
 def run_register(store: str | Path, config: PipelineConfig, quiet: bool = False
                  ) -> dict[str, Any]:
     """Estimate the transforms, warp and crop every frame, write ``registered``."""
     store = Path(store)
+    open_store(store)
+    with writing(store, "dfd register"):
+        return _run_register(store, config, quiet)
+
+
+def _run_register(store: Path, config: PipelineConfig, quiet: bool) -> dict[str, Any]:
     group = open_store(store)
     frames = group["frames"]
     n, h, w = frames.shape
@@ -74,8 +80,8 @@ def run_register(store: str | Path, config: PipelineConfig, quiet: bool = False
     warped = np.stack([registered_frame(data[k], result.transforms[k], crop, cv2.INTER_CUBIC)
                        for k in range(n)])
     color = None
-    if "color" in group:
-        src = group["color"]
+    src = store_array(group, "color")
+    if src is not None:
         color = np.stack([registered_frame(np.asarray(src[k]), result.transforms[k], crop,
                                            cv2.INTER_CUBIC) for k in range(n)])
     progress.advance()

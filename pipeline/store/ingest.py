@@ -2,7 +2,10 @@
 
 Frames are decoded one at a time into a frame-chunked staging array, then copied band by band
 into ``frames`` with z unchunked, so memory holds one frame plus one band of tiles at most. The
-store is written as ``STORE.partial`` and renamed when complete.
+store is written as ``STORE.partial`` and renamed when complete
+(:class:`~pipeline.store.replacement.FolderWriter`: ``--overwrite`` replaces only a store, never
+the dump or a folder holding it; both folders are locked while ingest writes). Whatever goes
+wrong, a full disk included, the partial store is removed once every write in flight is done.
 
 ``--watch`` follows an acquisition in progress: it waits for the manifest, takes each frame once
 its file is complete (its size stable over ``settle`` seconds and decodable, or renamed into
@@ -14,26 +17,49 @@ from __future__ import annotations
 
 import shutil
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import zarr
 
-from pipeline.errors import InputError
+from pipeline.errors import InputError, environment_error
 from pipeline.progress import Progress
 from pipeline.store import layout as st
-from pipeline.store.dump import MANIFEST, Acquisition, open_dump
+from pipeline.store.dump import MANIFEST, Acquisition, frame_file, open_dump
 from pipeline.store.manifest import Manifest, parse_manifest
+from pipeline.store.record import write_record
+from pipeline.store.replacement import FolderWriter, check_target
+
+INGEST_STAGING = f"{st.STAGING}/ingest"
+
+
+def check_tile(tile: int) -> int:
+    if isinstance(tile, bool) or not isinstance(tile, int) or tile < 1:
+        raise InputError("--tile", f"must be a positive number of pixels, got {tile!r}")
+    return tile
 
 
 class StoreWriter:
-    """Writes one store: frames into staging as they come, then the final layout and metadata."""
+    """Writes one store: frames into staging as they come, then the final layout and metadata.
 
-    def __init__(self, store: Path, overwrite: bool, tile: int) -> None:
-        self.store = store
-        self.partial = st.create_partial(store, overwrite)
-        self.tile = tile
-        self.group = zarr.open_group(self.partial, mode="w", zarr_format=3)
+    ``inputs`` are the paths the store is made from (the dump, its frame files): the store
+    may neither contain them nor lie inside them.
+    """
+
+    def __init__(self, store: Path, overwrite: bool, tile: int,
+                 inputs: Sequence[Path] = ()) -> None:
+        self.store = Path(store)
+        self.tile = check_tile(tile)
+        self.folder = FolderWriter(self.store, st.STORE, overwrite, "dfd ingest", inputs)
+        self.partial = self.folder.partial
+        try:
+            self.group = zarr.open_group(self.partial, mode="a", zarr_format=3)
+            write_record(self.partial, {"format": st.FORMAT, "complete": False})
+            zarr.open_group(self.partial / st.STAGING, mode="a", zarr_format=3)
+        except BaseException:
+            self.folder.abandon()
+            raise
         self.staging: zarr.Group | None = None
         self.arrived: set[int] = set()
 
@@ -48,7 +74,8 @@ class StoreWriter:
             raise InputError(where, "frames mix grey and colour, or pixel types")
         if self.staging is None:
             t = (1, min(self.tile, h), min(self.tile, w))
-            self.staging = zarr.open_group(self.partial / st.STAGING, mode="w", zarr_format=3)
+            self.staging = zarr.open_group(self.partial / INGEST_STAGING, mode="w",
+                                           zarr_format=3)
             self.staging.create_array("frames", shape=(n, h, w), chunks=t, dtype=acq.dtype)
             if acq.is_color:
                 self.staging.create_array("color", shape=(n, h, w, 3), chunks=t + (3,),
@@ -75,7 +102,7 @@ class StoreWriter:
             for y0 in range(0, h, t[0]):
                 band = slice(y0, min(y0 + t[0], h))
                 dst[:, band] = src[:n, band]
-        shutil.rmtree(self.partial / st.STAGING)
+        shutil.rmtree(self.partial / INGEST_STAGING)
         manifest = manifest or acq.manifest
         pixel = manifest.optics.object_pixel_mm() if manifest.optics else None
         self.group.attrs["ome"] = st.ome_metadata(*manifest.z_scale(), pixel,
@@ -91,18 +118,30 @@ class StoreWriter:
             **(extra or {}),
             "complete": True,
         }
-        st.commit(self.partial, self.store)
-        return self.store
+        return self.folder.commit()
 
     def abandon(self) -> None:
-        shutil.rmtree(self.partial, ignore_errors=True)
+        self.folder.abandon()
+
+
+def _os_failure(e: OSError, store: Path) -> BaseException:
+    """A full disk or a read-only folder is the user's to fix: one line naming the store."""
+    return environment_error(e, str(store), "nothing was written") or e
 
 
 def ingest(dump: str | Path, store: str | Path, overwrite: bool = False, tile: int = st.TILE,
-           quiet: bool = False) -> Path:
-    """Validate ``dump`` and write it to ``store``; returns the store path."""
-    acq = open_dump(dump)
-    writer = StoreWriter(Path(store), overwrite, tile)
+           quiet: bool = False, allow_outside_dump: bool = False) -> Path:
+    """Validate ``dump`` and write it to ``store``; returns the store path.
+
+    Frames must lie inside the dump unless ``allow_outside_dump``.
+    """
+    check_tile(tile)
+    acq = open_dump(dump, allow_outside_dump)
+    store = Path(store)
+    try:
+        writer = StoreWriter(store, overwrite, tile, [Path(dump), *acq.files])
+    except OSError as e:
+        raise _os_failure(e, store) from None
     progress = Progress("ingest", acq.n_frames, "frames", quiet)
     if acq.skipped:
         progress.note(f"not frames, left out: {', '.join(acq.skipped)}")
@@ -111,6 +150,9 @@ def ingest(dump: str | Path, store: str | Path, overwrite: bool = False, tile: i
             writer.add(acq, k)
             progress.advance()
         return writer.finish(acq)
+    except OSError as e:
+        writer.abandon()
+        raise _os_failure(e, store) from None
     except BaseException:
         writer.abandon()
         raise
@@ -130,14 +172,17 @@ def _complete_file(path: Path, sizes: dict[Path, tuple[int, float]], settle: flo
 
 def ingest_watch(dump: str | Path, store: str | Path, overwrite: bool = False,
                  tile: int = st.TILE, poll: float = 0.2, settle: float = 1.0,
-                 timeout: float | None = None, quiet: bool = False) -> Path:
+                 timeout: float | None = None, quiet: bool = False,
+                 allow_outside_dump: bool = False) -> Path:
     """Follow an acquisition in progress in folder ``dump`` (see the module docstring).
 
     ``timeout`` (seconds without a new frame) ends the wait with an InputError.
     """
     dump, store = Path(dump), Path(store)
+    check_tile(tile)
     if dump.exists() and not dump.is_dir():
         raise InputError(str(dump), "--watch follows a folder")
+    check_target(store, st.STORE, overwrite, [dump])
     progress = Progress("ingest --watch", 0, "frames", quiet)
     last_news = time.monotonic()
 
@@ -149,12 +194,12 @@ def ingest_watch(dump: str | Path, store: str | Path, overwrite: bool = False,
     while not _complete_file(dump / MANIFEST, sizes, settle):  # the folder may not exist yet
         waited_too_long(MANIFEST)
         time.sleep(poll)
-    acq = _open_growing(dump)
+    acq = _open_growing(dump, allow_outside_dump)
     progress.total = acq.n_frames
     writer: StoreWriter | None = None
     undecodable: dict[Path, tuple[int, float]] = {}
     try:
-        writer = StoreWriter(store, overwrite, tile)
+        writer = StoreWriter(store, overwrite, tile, [dump, *acq.files])
         while len(writer.arrived) < acq.n_frames:
             news = False
             for k in range(acq.n_frames):
@@ -197,18 +242,25 @@ def ingest_watch(dump: str | Path, store: str | Path, overwrite: bool = False,
             "frames_received": n, "frames_expected": acq.n_frames}})
         progress.note(f"interrupted: {store} holds frames 0-{n - 1} of {acq.n_frames}")
         raise
+    except OSError as e:
+        if writer is not None:
+            writer.abandon()
+        raise _os_failure(e, store) from None
     except BaseException:
         if writer is not None:
             writer.abandon()
         raise
 
 
-def _open_growing(dump: Path) -> Acquisition:
-    """The dump's manifest before its frames exist: validate it, defer the image checks."""
+def _open_growing(dump: Path, allow_outside_dump: bool = False) -> Acquisition:
+    """The dump's manifest before its frames exist: validate it, defer the image checks
+    (frame names must still stay inside the dump)."""
     from pipeline.store.dump import _load_manifest
 
-    manifest = parse_manifest(_load_manifest(dump / MANIFEST), str(dump / MANIFEST))
-    files = [dump / name for name in manifest.files]
+    where = dump / MANIFEST
+    manifest = parse_manifest(_load_manifest(where), str(where))
+    files = [frame_file(dump, name, f"{where}: frames[{k}].file", allow_outside_dump,
+                        must_exist=False) for k, name in enumerate(manifest.files)]
     return Acquisition(dump, manifest, files, shape=(0, 0))
 
 

@@ -35,7 +35,8 @@ from kernels.optics import OpticsError
 from pipeline.config.sections import MeshOptions
 from pipeline.errors import InputError
 from pipeline.progress import Progress
-from pipeline.store.layout import open_store, require_array, stack_manifest
+from pipeline.store.atomic import check_output_file
+from pipeline.store.layout import open_store, read_array, stack_manifest, store_array
 from pipeline.store.manifest import FocusSweep, Manifest
 from pipeline.surface.grid import GridMeshSource, band_count
 from pipeline.surface.mesh_io import MeshData, MeshSource, check_suffix, write_surface
@@ -128,13 +129,14 @@ def focus_positions(manifest: Manifest) -> NDArray[np.float64] | None:
 def surface_texture(group: zarr.Group, depth: NDArray, manifest: Manifest,
                     band: int = 512) -> tuple[NDArray[np.uint8], str]:
     """The colour image a surface is textured with, and what it is."""
-    if "aif" in group:
-        aif = np.asarray(group["aif"][...])
+    if store_array(group, "aif") is not None:
+        aif = read_array(group, "aif")
         if aif.shape[:2] != depth.shape:
             raise InputError("aif", f"shape {aif.shape} does not match depth {depth.shape}")
         return display_uint8(aif), "aif"
-    frames = group["color"] if "color" in group else group["frames"]
-    name = "color" if "color" in group else "frames"
+    color = store_array(group, "color")
+    frames = color if color is not None else group["frames"]
+    name = "color" if color is not None else "frames"
     focus = focus_positions(manifest)
     h, w = depth.shape
     out = np.empty((h, w) + frames.shape[3:], np.float32)
@@ -333,8 +335,11 @@ def run_mesh(store: str | Path, out: str | Path, opts: MeshOptions,
     if out.suffix.lower() == ".pcd":
         opts = replace(opts, points=True)
     check_suffix(out, opts.points)
-    if preview is not None and Path(preview).suffix.lower() != ".png":
-        raise InputError(str(preview), "a preview is written as .png")
+    check_output_file(out)
+    if preview is not None:
+        if Path(preview).suffix.lower() != ".png":
+            raise InputError(str(preview), "a preview is written as .png")
+        check_output_file(Path(preview))
     progress = Progress("mesh", 1, quiet=quiet)
     start = time.perf_counter()
     timings: dict[str, float] = {}
@@ -346,12 +351,12 @@ def run_mesh(store: str | Path, out: str | Path, opts: MeshOptions,
 
     group = open_store(store)
     manifest = stack_manifest(group)
-    depth = np.asarray(require_array(group, "depth")[...], np.float32)
+    depth = np.asarray(read_array(group, "depth"), np.float32)
     if depth.ndim != 2:
         raise InputError("depth", f"expected a 2-D array, got shape {depth.shape}")
     confidence = None
-    if "confidence" in group:
-        confidence = np.asarray(group["confidence"][...], np.float32)
+    if store_array(group, "confidence") is not None:
+        confidence = np.asarray(read_array(group, "confidence"), np.float32)
         if confidence.shape != depth.shape:
             raise InputError("confidence", f"shape {confidence.shape} differs from depth "
                                            f"{depth.shape}")

@@ -6,23 +6,26 @@ Formats, chosen by suffix:
   uchar) and faces ``vertex_indices`` (uchar count, int32 indices). Without faces it is a
   point cloud.
 - ``.obj``: Wavefront OBJ with ``v``, ``vt``, ``vn`` and ``f v/vt/vn`` (one index per vertex),
-  a ``.mtl`` material beside it (``STEM.mtl``) whose ``map_Kd`` is the texture
-  ``STEM_texture.png`` (the all-in-focus image).
+  a ``.mtl`` material beside it (``STEM-XXXXXXXX.mtl``) whose ``map_Kd`` is the texture
+  ``STEM_texture-XXXXXXXX.png`` (the all-in-focus image). ``XXXXXXXX`` is new for every write,
+  so the OBJ, renamed last, switches from the old surface to the new one in one step (an old
+  OBJ never meets a new texture); the companions of the OBJ it replaces are removed after.
 - ``.stl``: binary STL (a unit normal and three vertices per triangle; no colour).
 - ``.pcd``: binary PCD v0.7 point cloud ``x y z rgb normal_x normal_y normal_z`` (``rgb`` is
   the PCL packing of three bytes in a float).
 
 A writer takes a :class:`MeshSource`: counts plus iterators over vertex and face chunks, so a
 full-resolution grid mesh is streamed band by band and never held whole. Every file is first
-written as ``.NAME.partial.SUFFIX`` in the target folder and renamed when complete; an OBJ's
-texture and material are renamed before the OBJ itself.
+written as ``.NAME.partial.SUFFIX`` in the target folder and renamed when complete
+(:func:`pipeline.store.atomic.replace_files`); an OBJ's texture and material are renamed before
+the OBJ itself.
 """
 
 from __future__ import annotations
 
-import os
+import re
+import uuid
 from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -31,6 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.errors import InputError
+from pipeline.store.atomic import replace_files
 
 MESH_SUFFIXES = (".ply", ".obj", ".stl")
 POINT_SUFFIXES = (".ply", ".pcd")
@@ -102,34 +106,44 @@ class MeshData:
                    np.concatenate(faces) if faces else np.empty((0, 3), np.int64))
 
 
-def _partial(path: Path) -> Path:
-    return path.with_name(f".{path.name}.partial{path.suffix}")
-
-
-@contextmanager
-def atomic_files(*paths: Path) -> Iterator[list[Path]]:
-    """Temporary paths for ``paths``; on success they are renamed in order, on error removed."""
-    for p in paths:
-        p.parent.mkdir(parents=True, exist_ok=True)
-    tmps = [_partial(p) for p in paths]
-    try:
-        yield tmps
-        for tmp, p in zip(tmps, paths, strict=True):
-            os.replace(tmp, p)
-    finally:
-        for tmp in tmps:
-            tmp.unlink(missing_ok=True)
-
-
 def output_files(out: Path, points: bool) -> list[Path]:
-    """Every file a mesh or point-cloud output at ``out`` consists of (the main file last)."""
+    """Every file a mesh or point-cloud output at ``out`` consists of (the main file last);
+    an OBJ's companions carry a token new for each write."""
     if out.suffix.lower() == ".obj" and not points:
-        return [obj_texture_path(out), out.with_suffix(".mtl"), out]
+        token = uuid.uuid4().hex[:8]
+        return [obj_texture_path(out, token), out.with_name(f"{out.stem}-{token}.mtl"), out]
     return [out]
 
 
-def obj_texture_path(out: Path) -> Path:
-    return out.with_name(f"{out.stem}_texture.png")
+def obj_texture_path(out: Path, token: str) -> Path:
+    return out.with_name(f"{out.stem}_texture-{token}.png")
+
+
+def obj_companions(obj: Path) -> list[Path]:
+    """The material and texture files an OBJ written by ``dfd mesh`` refers to (none for
+    another program's OBJ): what replacing it leaves unused."""
+    if not obj.is_file():
+        return []
+    try:
+        with open(obj, "rb") as f:
+            head = f.read(65536).decode("ascii", "replace").splitlines()
+    except OSError:
+        return []
+    if not head or not head[0].startswith("# dfd mesh"):
+        return []
+    found = []
+    for line in head:
+        if line.startswith("mtllib "):
+            mtl = obj.with_name(line.split(None, 1)[1].strip())
+            if mtl.parent == obj.parent and mtl.is_file():
+                found.append(mtl)
+                text = mtl.read_text(encoding="ascii", errors="replace")
+                for key in re.findall(r"^map_Kd\s+(\S+)", text, re.MULTILINE):
+                    tex = obj.with_name(key)
+                    if tex.parent == obj.parent and tex.is_file():
+                        found.append(tex)
+            break
+    return found
 
 
 def check_suffix(out: Path, points: bool) -> None:
@@ -147,7 +161,8 @@ def write_surface(out: Path, source: MeshSource, points: bool, comments: list[st
     check_suffix(out, points)
     suffix = out.suffix.lower()
     paths = output_files(out, points)
-    with atomic_files(*paths) as tmps:
+    unused = [p for p in obj_companions(out) if p not in paths] if suffix == ".obj" else []
+    with replace_files(*paths) as tmps:
         if suffix == ".ply":
             write_ply(tmps[0], source, comments, faces=not points)
         elif suffix == ".pcd":
@@ -158,6 +173,8 @@ def write_surface(out: Path, source: MeshSource, points: bool, comments: list[st
             _write_texture(tmps[0], texture)
             write_mtl(tmps[1], paths[0].name)
             write_obj(tmps[2], source, paths[1].name, comments)
+    for p in unused:  # the companions of the OBJ just replaced
+        p.unlink(missing_ok=True)
     return paths
 
 

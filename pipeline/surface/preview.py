@@ -23,7 +23,8 @@ from numpy.typing import NDArray
 
 from kernels.rasterize import render_mesh
 from kernels.surface import vertex_normals
-from pipeline.surface.mesh_io import MeshData, atomic_files
+from pipeline.store.atomic import replace_files
+from pipeline.surface.mesh_io import MeshData
 
 
 def auto_exaggeration(positions: NDArray) -> float:
@@ -122,6 +123,6 @@ def write_preview(path: Path, mesh: MeshData, texture: NDArray[np.uint8], opts,
     for line in lines:
         draw.text((12, y), line, fill=(30, 32, 36), font=font)
         y += size + 6
-    with atomic_files(path) as (tmp,):
+    with replace_files(path) as (tmp,):
         img.save(tmp, format="PNG")
     return factor
