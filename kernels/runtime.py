@@ -63,7 +63,9 @@ def init_taichi(arch: str = "cpu", threads: int | None = None) -> Any:
             raise BackendUnavailable(f"taichi is not installed ({e}); pip install taichi") from e
         kwargs: dict[str, Any] = dict(
             arch=getattr(ti, arch), default_fp=ti.f32, offline_cache=True,
-            offline_cache_file_path=str(cache_dir("taichi")), log_level=ti.WARN,
+            offline_cache_file_path=str(cache_dir("taichi")),
+            # a GPU arch that falls back is reported below; its warnings would only add lines
+            log_level=ti.WARN if arch == "cpu" else ti.ERROR,
         )
         if threads:
             kwargs["cpu_max_num_threads"] = int(threads)
@@ -74,6 +76,7 @@ def init_taichi(arch: str = "cpu", threads: int | None = None) -> Any:
             ti.reset()
             raise BackendUnavailable(f"taichi could not start on {arch} (it fell back to "
                                      f"{actual}); is the GPU driver present?")
+        ti.set_logging_level(ti.WARN)
         _taichi_state.update(ti=ti, arch=arch, threads=threads)
         return ti
 

@@ -42,6 +42,14 @@ class StackContext:
                                          f"{self.manifest.sweep_kind!r} acquisition")
         return self.manifest
 
+    def need_neighbours(self, method: str) -> None:
+        """A focus measure compares each pixel with its neighbours: a frame of one pixel
+        has none."""
+        _, h, w = self.shape
+        if h * w < 2:
+            raise InputError("frames", f"{h}×{w} px: {method} needs frames of at least two "
+                                       "pixels (a focus measure compares neighbours)")
+
     @property
     def shape(self) -> tuple[int, int, int]:
         n, h, w = self.frames.shape

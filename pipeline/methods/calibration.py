@@ -34,6 +34,7 @@ def calibrate_blur_slope(context: StackContext, manifest: FocusSweep,
                          config: PipelineConfig, backend: BackendSpec) -> dict[str, Any]:
     """``{"blur_slope": c, ...diagnostics}`` for an uncalibrated stage sweep."""
     cfg, geo = config.calibration, config.geometric
+    context.need_neighbours("calibrating the blur slope")
     n = context.shape[0]
     z = manifest.focus_positions()
     k = cfg.pair_step

@@ -58,6 +58,7 @@ class DffMethod:
              backend: BackendSpec) -> MethodPlan:
         _, h, w = context.shape
         manifest = context.focus_sweep(self.name)
+        context.need_neighbours("--method dff")
         params = config.dff.params()
         # image-distance sweeps: the in-focus v becomes D by the thin lens; stage sweeps: z*
         lens = manifest.lens if isinstance(manifest, ImageDistanceManifest) else None

@@ -19,6 +19,7 @@ coefficients), not tile by tile.
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import asdict
 from datetime import UTC, datetime
 from pathlib import Path
@@ -32,7 +33,7 @@ from kernels.noise import stack_noise_sigma
 from pipeline import __version__
 from pipeline.config import PipelineConfig
 from pipeline.errors import InputError
-from pipeline.methods.base import intensity_scale
+from pipeline.methods.base import StackContext, intensity_scale
 from pipeline.progress import Progress
 from pipeline.stages.depth import input_array, input_provenance
 from pipeline.store.layout import (
@@ -84,11 +85,14 @@ def _run_aif(store: Path, config: PipelineConfig, method: str, quiet: bool) -> d
     index = None
     threads = config.depth.threads
     if method == "sr":
-        fused = fuse_sparse(lum, params, color, threads)
+        with warnings.catch_warnings():  # small frames: PyWavelets warns of edge effects
+            warnings.filterwarnings("ignore", message="Level value of", category=UserWarning)
+            fused = fuse_sparse(lum, params, color, threads)
     elif method == "pick":
         manifest = stack_manifest(group)
         if not isinstance(manifest, FocusSweep):
             raise InputError("--method", "pick needs a focus sweep")
+        StackContext(frames, manifest).need_neighbours("--method pick")
         index = focus_index(lum, manifest, config)
         fused = fuse_pick(lum, index, blend, color)
     else:

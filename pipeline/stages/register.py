@@ -43,6 +43,8 @@ from pipeline.methods.base import intensity_scale
 from pipeline.progress import Progress
 from pipeline.store.layout import OutputSpec, StagedOutputs, open_store, store_array, writing
 
+MIN_SIDE = 8  # phase correlation and the feature search need a few pixels each way
+
 
 def run_register(store: str | Path, config: PipelineConfig, quiet: bool = False
                  ) -> dict[str, Any]:
@@ -59,6 +61,9 @@ def _run_register(store: Path, config: PipelineConfig, quiet: bool) -> dict[str,
     n, h, w = frames.shape
     params, separations = config.register.params(), config.register.separations
     reference = config.register.reference
+    if min(h, w) < MIN_SIDE:
+        raise InputError("frames", f"{h}×{w} px: too small to register (frames need at least "
+                                   f"{MIN_SIDE} px on each side)")
     if reference is not None and not 0 <= reference < n:
         raise InputError("register.reference", f"must be a frame index in [0, {n - 1}]")
     progress = Progress("register", 3, "steps", quiet)
@@ -73,6 +78,9 @@ def _run_register(store: Path, config: PipelineConfig, quiet: bool) -> dict[str,
         raise InputError("register", str(e)) from None
     progress.advance()
     hh, ww = crop[0].stop - crop[0].start, crop[1].stop - crop[1].start
+    if hh < 1 or ww < 1:
+        raise InputError("register", "the aligned frames share no common area; check "
+                                     "register.model and the stack")
     if hh * ww < 0.25 * h * w:
         progress.note(f"warning: the frames share only {hh}×{ww} of {h}×{w} px; "
                       "check the transforms in the `registered` attributes")

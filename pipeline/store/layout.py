@@ -96,7 +96,10 @@ def ome_metadata(
 
 def writing(store: str | Path, command: str) -> StoreLock:
     """The store's writer lock for ``command`` (``with writing(store, "dfd depth"): ...``)."""
-    return StoreLock(Path(store), command, LOCK_FILE)
+    store = Path(store)
+    if store.is_dir() and not (store / STAGING / "zarr.json").exists():  # older stores
+        zarr.open_group(store / STAGING, mode="a", zarr_format=3)
+    return StoreLock(store, command, LOCK_FILE)
 
 
 def _note(text: str) -> None:
@@ -323,8 +326,9 @@ class StagedOutputs:
         for run in self._runs():
             record = _read_run(run)
             if record is None:
-                self.note(f"the unfinished run in {run.name} has no readable record; "
-                          "starting over")
+                if (run / "run.json").exists():
+                    self.note(f"the unfinished run in {run.name} has an unreadable record; "
+                              "starting over")
                 continue
             if record["run"] != self.run_info:
                 raise InputError("--resume", "the unfinished run used other parameters; "

@@ -84,6 +84,7 @@ def finish_publishing(store: Path) -> bool:
         _prune_empty_groups(store, name)
     del meta["publishing"]
     write_record(store, meta)
+    (staging / "run.json").unlink(missing_ok=True)  # what is left is no run to resume
     shutil.rmtree(staging, ignore_errors=True)
     return True
 

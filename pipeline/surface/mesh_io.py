@@ -119,6 +119,14 @@ def obj_texture_path(out: Path, token: str) -> Path:
     return out.with_name(f"{out.stem}_texture-{token}.png")
 
 
+def stray_companions(obj: Path) -> list[Path]:
+    """Companions of ``obj``'s name that a write killed before its OBJ was renamed left."""
+    pattern = re.compile(rf"{re.escape(obj.stem)}(-[0-9a-f]{{8}}\.mtl|_texture-[0-9a-f]{{8}}\.png)")
+    if not obj.parent.is_dir():
+        return []
+    return [p for p in obj.parent.iterdir() if pattern.fullmatch(p.name) and p.is_file()]
+
+
 def obj_companions(obj: Path) -> list[Path]:
     """The material and texture files an OBJ written by ``dfd mesh`` refers to (none for
     another program's OBJ): what replacing it leaves unused."""
@@ -161,7 +169,7 @@ def write_surface(out: Path, source: MeshSource, points: bool, comments: list[st
     check_suffix(out, points)
     suffix = out.suffix.lower()
     paths = output_files(out, points)
-    unused = [p for p in obj_companions(out) if p not in paths] if suffix == ".obj" else []
+    old = obj_companions(out) if suffix == ".obj" else []
     with replace_files(*paths) as tmps:
         if suffix == ".ply":
             write_ply(tmps[0], source, comments, faces=not points)
@@ -173,8 +181,9 @@ def write_surface(out: Path, source: MeshSource, points: bool, comments: list[st
             _write_texture(tmps[0], texture)
             write_mtl(tmps[1], paths[0].name)
             write_obj(tmps[2], source, paths[1].name, comments)
-    for p in unused:  # the companions of the OBJ just replaced
-        p.unlink(missing_ok=True)
+    if suffix == ".obj":  # the companions of the OBJ just replaced, and of killed writes
+        for p in {*old, *stray_companions(out)} - set(paths):
+            p.unlink(missing_ok=True)
     return paths
 
 
