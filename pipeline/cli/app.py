@@ -44,20 +44,20 @@ def main(argv: list[str] | None = None) -> int:
         cli.main(args=argv, prog_name="dfd", standalone_mode=False)
         return 0
     except InputError as e:
-        print(f"dfd: error: {e.where}: {e.message}", file=sys.stderr)
+        error_line(f"{e.where}: {e.message}")
         return 2
     except BackendUnavailable as e:  # stages name the option; this is the fallback
-        print(f"dfd: error: backend: {e}", file=sys.stderr)
+        error_line(f"backend: {e}")
         return 2
     except OSError as e:
         known = environment_error(e)
         if known is None:
             report_internal_error(e)
             return 1
-        print(f"dfd: error: {known.where}: {known.message}", file=sys.stderr)
+        error_line(f"{known.where}: {known.message}")
         return 2
     except click.exceptions.ClickException as e:
-        print(f"dfd: error: {e.format_message().splitlines()[0]}", file=sys.stderr)
+        error_line(e.format_message().splitlines()[0])
         return 2
     except click.exceptions.Abort:
         print("dfd: interrupted", file=sys.stderr)
@@ -67,6 +67,12 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:
         report_internal_error(e)
         return 1
+
+
+def error_line(text: str) -> None:
+    """One line on stderr, whatever the user typed: control characters are escaped."""
+    line = "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+    print(f"dfd: error: {line}", file=sys.stderr)
 
 
 def report_internal_error(e: BaseException) -> None:

@@ -28,7 +28,7 @@ def evaluate(store: Path, gt: Path, name: str, plot: Path | None) -> None:
     from pipeline.store.layout import dfd_attrs, open_store, read_array, require_array
 
     if plot is not None:
-        check_output_file(plot)
+        check_output_file(plot, outside=store)
     group = open_store(store)
     crop = require_array(group, name).attrs.get("dfd", {}).get("crop")
     estimate = np.asarray(read_array(group, name), dtype=np.float64)

@@ -21,7 +21,7 @@ def export(store: Path, name: str, out: Path, index: int | None) -> None:
     from pipeline.stages.export import check_export_path, write_array
     from pipeline.store.layout import dfd_attrs, open_store, read_array, require_array
 
-    check_export_path(out)
+    check_export_path(out, store)
     group = open_store(store)
     arr = require_array(group, name)
     data = read_array(group, name, Ellipsis if index is None else _plane(arr, index, name))

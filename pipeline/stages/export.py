@@ -19,12 +19,13 @@ SUFFIXES = (".npy", ".tif", ".tiff", ".png")
 NAN_RGB = (64, 64, 64)
 
 
-def check_export_path(out: Path) -> None:
-    """Before reading anything: a file name with a known suffix, in a folder we can write."""
+def check_export_path(out: Path, store: Path | None = None) -> None:
+    """Before reading anything: a file name with a known suffix, in a folder we can write,
+    outside the ``store`` it comes from."""
     suffix = out.suffix.lower()
     if suffix not in SUFFIXES:
         raise InputError(str(out), f"unknown format {suffix!r} (use {', '.join(SUFFIXES)})")
-    check_output_file(out)
+    check_output_file(out, outside=store)
 
 
 def write_array(data: NDArray, out: Path, label: str, unit: str | None,
@@ -50,7 +51,8 @@ def _write(data: NDArray, out: Path, suffix: str, label: str, unit: str | None,
         if suffix == ".npy":
             np.save(tmp, data)
         elif suffix in (".tif", ".tiff"):
-            tifffile.imwrite(tmp, data)
+            colour = data.ndim == 3 and data.shape[-1] in (3, 4)
+            tifffile.imwrite(tmp, data, photometric="rgb" if colour else "minisblack")
         elif label == "aif" or (data.ndim == 3 and data.shape[-1] == 3):
             _write_image_png(data, tmp)
         else:

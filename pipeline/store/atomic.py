@@ -55,12 +55,16 @@ def replace_files(*paths: Path) -> Iterator[list[Path]]:
             tmp.unlink(missing_ok=True)
 
 
-def check_output_file(path: Path, where: str | None = None) -> None:
-    """An output file the user named: not a directory, in a folder that exists or can be made.
+def check_output_file(path: Path, where: str | None = None,
+                      outside: Path | None = None) -> None:
+    """An output file the user named: not a directory, in a folder that exists or can be made,
+    and not inside ``outside`` (the store it is made from).
 
     Nothing is created here; the write itself still reports a full disk or a read-only folder.
     """
     where = where or str(path)
+    if outside is not None and path.resolve().is_relative_to(Path(outside).resolve()):
+        raise InputError(where, f"lies inside the store {outside}; write outputs elsewhere")
     if path.is_dir():
         raise InputError(where, "is a directory; give the name of a file to write")
     parent = path.parent
@@ -69,7 +73,9 @@ def check_output_file(path: Path, where: str | None = None) -> None:
     if not parent.is_dir():
         raise InputError(where, f"{parent} is a file, not a folder")
     if not os.access(parent, os.W_OK):
-        raise InputError(where, f"cannot write in {parent} (permission denied)")
+        read_only = bool(os.statvfs(parent).f_flag & os.ST_RDONLY)
+        raise InputError(where, f"cannot write in {parent} ("
+                                + ("read-only file system)" if read_only else "permission denied)"))
 
 
 def settle_zarr_writes(timeout: float = 60.0) -> None:

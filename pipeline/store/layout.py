@@ -39,7 +39,13 @@ import zarr
 
 from pipeline.errors import InputError
 from pipeline.store.atomic import write_atomic
-from pipeline.store.lock import StoreBusy, StoreLock, check_still_held
+from pipeline.store.lock import (
+    StoreBusy,
+    StoreLock,
+    check_still_held,
+    describe_holder,
+    is_locked,
+)
 from pipeline.store.manifest import Manifest, parse_manifest
 from pipeline.store.publish import (
     check_generation,
@@ -54,7 +60,6 @@ from pipeline.store.record import (
     is_complete_store,
     is_store,
     read_record,
-    write_record,
 )
 from pipeline.store.replacement import FolderKind, partial_path, recover
 
@@ -116,9 +121,13 @@ def open_store(path: str | Path, mode: str = "r") -> zarr.Group:
     if done:
         _note(f"{store}: {done}")
     if not store.exists():
-        if partial_path(store).exists():
-            raise InputError(str(store), f"ingest was interrupted ({partial_path(store).name} "
-                                         "is left); run `dfd ingest` again")
+        partial = partial_path(store)
+        if is_locked(partial / LOCK_FILE):
+            raise StoreBusy(str(store), f"{describe_holder(partial / LOCK_FILE)} is writing "
+                                        "it; wait for it to finish")
+        if partial.exists():
+            raise InputError(str(store), f"ingest was interrupted ({partial.name} is left); "
+                                         "run `dfd ingest` again")
         raise InputError(str(store), "store not found")
     if not store.is_dir():
         raise InputError(str(store), "is a file, not a store")
@@ -169,14 +178,6 @@ def dfd_attrs(group: zarr.Group) -> dict[str, Any]:
 def stack_manifest(group: zarr.Group) -> Manifest:
     """The typed manifest a store was ingested with."""
     return parse_manifest(dfd_attrs(group)["manifest"], f"{group.store} manifest")
-
-
-def update_dfd_attrs(group: zarr.Group, **changes: Any) -> None:
-    """Change keys of the store's record (read fresh from disk, replaced by one rename)."""
-    root = store_path(group)
-    meta = read_record(root) or dfd_attrs(group)
-    meta.update(changes)
-    write_record(root, meta)
 
 
 ARRAY_NAME_RULE = "names such as depth or pairs/depth: letters, digits, _ . -, parts joined by /"

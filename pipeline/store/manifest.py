@@ -361,7 +361,7 @@ def parse_manifest(manifest: Any, where: str = "acquisition.json") -> Manifest:
     if not isinstance(frames, list) or not frames:
         raise InputError(f"{where}: frames", "must be a non-empty list")
     kind = m.setdefault("sweep", _infer_kind(frames))
-    if kind not in KINDS:
+    if not isinstance(kind, str) or kind not in KINDS:
         raise InputError(f"{where}: sweep", f"must be one of {', '.join(map(repr, KINDS))}, "
                                             f"got {kind!r}")
     cls = KINDS[kind]

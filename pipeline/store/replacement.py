@@ -60,11 +60,11 @@ def old_copies(target: Path) -> list[Path]:
     """Folders an interrupted replacement of ``target`` left (``TARGET.old-XXXXXXXX``)."""
     if not target.parent.is_dir():
         return []
-    return sorted(p for p in target.parent.glob(f"{glob_escape(target.name)}.old-*")
+    return sorted(p for p in target.parent.glob(f"{_glob_escape(target.name)}.old-*")
                   if _OLD.search(p.name) and p.name[: -len(".old-12345678")] == target.name)
 
 
-def glob_escape(name: str) -> str:
+def _glob_escape(name: str) -> str:
     return re.sub(r"([*?\[])", r"[\1]", name)
 
 

@@ -335,11 +335,11 @@ def run_mesh(store: str | Path, out: str | Path, opts: MeshOptions,
     if out.suffix.lower() == ".pcd":
         opts = replace(opts, points=True)
     check_suffix(out, opts.points)
-    check_output_file(out)
+    check_output_file(out, outside=Path(store))
     if preview is not None:
         if Path(preview).suffix.lower() != ".png":
             raise InputError(str(preview), "a preview is written as .png")
-        check_output_file(Path(preview))
+        check_output_file(Path(preview), outside=Path(store))
     progress = Progress("mesh", 1, quiet=quiet)
     start = time.perf_counter()
     timings: dict[str, float] = {}
