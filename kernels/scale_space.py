@@ -52,6 +52,14 @@ def kernel_variance(kernel: NDArray[np.float64]) -> float:
     return float(np.sum(kernel * x * x))
 
 
+# Far beyond any useful bank (the defaults: 0.5 px, 3.5 sigmas, about 20 levels); past these
+# the kernels alone would take more memory than any stack.
+MAX_LEVELS = 1000
+MAX_SIGMA_MIN = 100.0
+MAX_TRUNCATE = 10.0
+MAX_RATIO = 16.0
+
+
 @dataclass(frozen=True)
 class BlurBank:
     """A ladder of blur levels: nominal spreads ``sigmas`` (``sigmas[0] == 0``) and a truncation.
@@ -80,11 +88,18 @@ class BlurBank:
 
         ``ratio`` is the variance ratio of neighbouring levels (the spread ratio is its root).
         """
-        if not (ratio > 1):
-            raise ValueError(f"bank ratio must be > 1, got {ratio}")
+        if not (1 < ratio <= MAX_RATIO):
+            raise ValueError(f"bank ratio must be in (1, {MAX_RATIO}], got {ratio}")
+        if not (0 < sigma_min <= MAX_SIGMA_MIN):
+            raise ValueError(f"sigma_min must be in (0, {MAX_SIGMA_MIN}] px, got {sigma_min}")
+        if not (0 < truncate <= MAX_TRUNCATE):
+            raise ValueError(f"truncate must be in (0, {MAX_TRUNCATE}] sigmas, got {truncate}")
         sigmas = [0.0, sigma_min]
         target = max(float(max_delta_sigma), sigma_min) ** 2
         while kernel_variance(gaussian_kernel(sigmas[-1], truncate)) < target:
+            if len(sigmas) > MAX_LEVELS:
+                raise ValueError(f"bank ratio {ratio} needs more than {MAX_LEVELS} levels to "
+                                 f"reach a spread of {max_delta_sigma} px; raise it")
             sigmas.append(sigmas[-1] * math.sqrt(ratio))
         return cls(tuple(sigmas), truncate)
 

@@ -112,11 +112,12 @@ KNOWN_KEYS = [f"{section}.{key}" for section, table in config_dict(PipelineConfi
 @given(items=st.lists(st.tuples(st.sampled_from(KNOWN_KEYS) | st.text(max_size=12),
                                 SCALARS | st.lists(NUMBERS, max_size=3)), max_size=4))
 def test_random_config_values(items):
-    """``--set`` items straight into the loader: a config, or one InputError line."""
+    """``--set`` items straight into the loader: a config, or an InputError naming the item
+    (the command line prints it on one line, escaping what the user typed)."""
     try:
         cli_config(None, tuple(_setting(k, v) for k, v in items))
     except InputError as e:
-        assert "\n" not in f"{e.where}: {e.message}"
+        assert e.where and e.message
 
 
 OPTIONS = st.one_of(

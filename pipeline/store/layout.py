@@ -232,10 +232,9 @@ def read_array(group: zarr.Group, name: str, selection: Any = Ellipsis) -> np.nd
     """
     arr = require_array(group, name)
     data = np.asarray(arr[selection])
-    now = read_record(store_path(group)) or {}
-    before = dfd_attrs(group).get("arrays", {}).get(name)
-    if now.get("arrays", {}).get(name) != before or name in (now.get("publishing") or {}).get(
-            "names", ()):
+    before, now = dfd_attrs(group), read_record(store_path(group)) or {}
+    if (now.get("arrays", {}).get(name) != before.get("arrays", {}).get(name)
+            or now.get("publishing") != before.get("publishing")):
         raise InputError(name, "the store was updated while it was read; run the command "
                                "again")
     return data

@@ -70,6 +70,8 @@ class StoreLock:
         return str(self.path.resolve()) in self._held
 
     def acquire(self) -> StoreLock:
+        if not self.root.is_dir():
+            raise InputError(str(self.root), "not found (nothing to lock)")
         self.path.parent.mkdir(parents=True, exist_ok=True)
         key = str(self.path.resolve())
         held = self._held.get(key)
