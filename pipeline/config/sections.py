@@ -402,3 +402,10 @@ class PipelineConfig:
     defocus_map: DefocusMapConfig = field(default_factory=DefocusMapConfig)
     stereo: StereoConfig = field(default_factory=StereoConfig)
     structured_light: StructuredLightConfig = field(default_factory=StructuredLightConfig)
+
+    def source_of(self, section: str, key: str) -> str:
+        """Where the value of ``section.key`` came from, as the user typed it: ``--device
+        (depth.device)``, ``DFD_BACKEND (depth.backend)``, ``my.toml: depth.backend``; the
+        key itself for a default. The loader records it (:func:`pipeline.config.build_config`).
+        """
+        return self.__dict__.get("_sources", {}).get((section, key), f"{section}.{key}")

@@ -355,15 +355,11 @@ def drop_stale(plan: RunPlan, metrics: dict[str, Any], log: RunLog) -> None:
         group = open_output_store(plan)
         stale = [a for a in STEP_ARRAYS.get(name, ()) if group is not None and a in group]
         if stale:
-            from pipeline.store.layout import dfd_attrs, open_store, update_dfd_attrs
+            from pipeline.store.layout import writing
+            from pipeline.store.publish import withdraw
 
-            for array in stale:
-                shutil.rmtree(plan.store / array)
-            group = open_store(plan.store, mode="r+")
-            arrays = dict(dfd_attrs(group).get("arrays", {}))
-            for array in stale:
-                arrays.pop(array, None)
-            update_dfd_attrs(group, arrays=arrays)
+            with writing(plan.store, "dfd run"):
+                withdraw(plan.store, stale)
         log.say(f"{name}: no longer a step; removed what it made")
 
 

@@ -10,7 +10,6 @@ the dump: ``photo.tif`` (grey, ``uint8`` or ``uint16``), ``acquisition.json`` (`
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -20,6 +19,7 @@ import tifffile
 from kernels.optics import FOCUS_SIDES, FocusedLens
 from kernels.render_single import LayeredScene, render_single
 from pipeline.errors import InputError, optics_errors
+from pipeline.simulate.dump_writer import texture_files, write_dump
 from pipeline.simulate.scenes import TEXTURES, load_texture
 
 # the planes' textures after the ones asked for, in this order
@@ -76,8 +76,6 @@ def simulate_single(spec: SingleImageSpec, out: str | Path, overwrite: bool = Fa
     """Render the photograph of ``spec`` into the dump ``out`` (written whole, then renamed)."""
     _validate(spec)
     out = Path(out)
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise InputError(str(out), "exists and is not empty; pass --overwrite to replace it")
     with optics_errors():
         lens = FocusedLens.from_optics(spec.focal_length_mm, spec.focus_distance_mm,
                                        f_number=spec.f_number, pixel_size_mm=spec.pixel_size_mm)
@@ -101,11 +99,7 @@ def simulate_single(spec: SingleImageSpec, out: str | Path, overwrite: bool = Fa
     if spec.focus_side != "unknown":
         manifest["focus_side"] = spec.focus_side
 
-    partial = out.with_name(out.name + ".partial")
-    if partial.exists():
-        shutil.rmtree(partial)
-    partial.mkdir(parents=True)
-    try:
+    def write(partial: Path) -> None:
         tifffile.imwrite(partial / "photo.tif", pixels, photometric="minisblack")
         (partial / "acquisition.json").write_text(json.dumps(manifest, indent=2))
         np.save(partial / "ground_truth_blur.npy", render.blur.astype(np.float32))
@@ -113,10 +107,5 @@ def simulate_single(spec: SingleImageSpec, out: str | Path, overwrite: bool = Fa
         truth = {"spec": asdict(spec), "blur_unit": "px", "depth_unit": "mm",
                  "sigma_at_infinity_px": lens.sigma_at_infinity}
         (partial / "ground_truth.json").write_text(json.dumps(truth, indent=2))
-    except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)
-        raise
-    if out.exists():
-        shutil.rmtree(out)
-    partial.rename(out)
-    return out
+
+    return write_dump(out, overwrite, write, texture_files(spec.textures()))

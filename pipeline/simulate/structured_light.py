@@ -14,7 +14,6 @@ spanning the range and 5 mm beyond. Written into the dump: ``stripes_K.tif``, ``
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -24,6 +23,7 @@ import tifffile
 from kernels.render_structured import PSFS, SCENES, Camera, Projector, render_structured_light
 from kernels.render_structured import scene_depth as render_scene_depth
 from pipeline.errors import InputError
+from pipeline.simulate.dump_writer import texture_files, write_dump
 from pipeline.simulate.scenes import TEXTURES, load_texture
 
 
@@ -92,8 +92,6 @@ def simulate_structured(spec: StructuredLightSpec, out: str | Path,
     """Render the dump of ``spec`` into ``out`` (written whole, then renamed)."""
     _validate(spec)
     out = Path(out)
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise InputError(str(out), "exists and is not empty; pass --overwrite to replace it")
     shape = (spec.height, spec.width)
     projector = Projector(spec.period_px, spec.duty, spec.orientation, spec.projector_focus_mm,
                           spec.aperture_radius_mm, spec.psf)
@@ -138,11 +136,7 @@ def simulate_structured(spec: StructuredLightSpec, out: str | Path,
         images["dark.tif"] = render.dark
         manifest["dark"] = "dark.tif"
 
-    partial = out.with_name(out.name + ".partial")
-    if partial.exists():
-        shutil.rmtree(partial)
-    partial.mkdir(parents=True)
-    try:
+    def write(partial: Path) -> None:
         for name, image in images.items():
             tifffile.imwrite(partial / name, pixels(image), photometric="minisblack")
         (partial / "acquisition.json").write_text(json.dumps(manifest, indent=2))
@@ -151,10 +145,5 @@ def simulate_structured(spec: StructuredLightSpec, out: str | Path,
         truth = {"spec": asdict(spec), "depth_unit": "mm", "blur_unit": "px",
                  "projector": asdict(projector), "camera": asdict(camera)}
         (partial / "ground_truth.json").write_text(json.dumps(truth, indent=2))
-    except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)
-        raise
-    if out.exists():
-        shutil.rmtree(out)
-    partial.rename(out)
-    return out
+
+    return write_dump(out, overwrite, write, texture_files([spec.texture]))

@@ -17,7 +17,6 @@ Written: ``g{G}_{view}.tif`` frames, ``acquisition.json`` (CONTRACT §6, with ``
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -29,6 +28,7 @@ from kernels.render_views import VIEWS, deep_scene, render_views
 from pipeline.config import load_optics_preset
 from pipeline.errors import InputError, optics_errors
 from pipeline.progress import Progress
+from pipeline.simulate.dump_writer import texture_files, write_dump
 from pipeline.simulate.scenes import load_texture
 
 REFERENCE_WIDTH = 640  # the preset's pixel size is for this many pixels across
@@ -71,8 +71,6 @@ def simulate_views(spec: ViewsSpec, out: str | Path, overwrite: bool = False,
     """Render the views dump of ``spec`` into ``out`` (written whole, then renamed)."""
     _validate(spec)
     out = Path(out)
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise InputError(str(out), "exists and is not empty; pass --overwrite to replace it")
     preset = load_optics_preset(spec.optics)
     o = dict(preset["optics"])
     scale = REFERENCE_WIDTH / spec.width
@@ -98,11 +96,7 @@ def simulate_views(spec: ViewsSpec, out: str | Path, overwrite: bool = False,
     progress = Progress("simulate", len(focus), "groups", quiet)
     rendered = render_views(layers, shape, lens, focal_px, baseline, focus, rng,
                             spec.full_well, spec.read_noise, spec.zero_disparity_px)
-    partial = out.with_name(out.name + ".partial")
-    if partial.exists():
-        shutil.rmtree(partial)
-    partial.mkdir(parents=True)
-    try:
+    def write(partial: Path) -> None:
         frames = []
         for g, views in enumerate(rendered.views):
             for name, img in zip(VIEWS, views, strict=True):
@@ -127,13 +121,8 @@ def simulate_views(spec: ViewsSpec, out: str | Path, overwrite: bool = False,
         np.save(partial / "ground_truth_disparity.npy", rendered.disparity)
         (partial / "ground_truth.json").write_text(json.dumps({"spec": asdict(spec)},
                                                               indent=2))
-    except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)
-        raise
-    if out.exists():
-        shutil.rmtree(out)
-    partial.rename(out)
-    return out
+
+    return write_dump(out, overwrite, write, texture_files(spec.textures))
 
 
 def _object_bands(near: float, far: float) -> list[tuple[float, float]]:

@@ -28,6 +28,7 @@ from pipeline.errors import InputError
 from pipeline.methods.base import intensity_scale
 from pipeline.store import layout as st
 from pipeline.store.manifest import VIEW_NAMES, Manifest, ViewsManifest
+from pipeline.store.replacement import FolderWriter
 
 METHODS = ("confidence", "dfeet")
 
@@ -103,10 +104,15 @@ def run_fuse(stores: list[Path], out: Path, method: str = "confidence",
 
 def _write(stores: list[Path], first: zarr.Group, out: Path, overwrite: bool, fused: Any,
            method: str, unit: str) -> None:
-    """A new store: the first input's frames and manifest, the fused arrays, then commit."""
-    partial = st.create_partial(out, overwrite)
+    """A new store: the first input's frames and manifest, the fused arrays, then commit.
+
+    Written through :class:`~pipeline.store.replacement.FolderWriter`: ``--overwrite`` replaces
+    only a store, never an input, and a kill leaves the old ``out`` or the new one.
+    """
+    writer = FolderWriter(out, st.STORE, overwrite, "dfd fuse", inputs=stores)
+    partial = writer.partial
     try:
-        group = zarr.open_group(partial, mode="w", zarr_format=3)
+        group = zarr.open_group(partial, mode="a", zarr_format=3)
         for name in ("frames", "color"):  # arrays are members by their folders
             if (Path(stores[0]) / name).exists():
                 shutil.copytree(Path(stores[0]) / name, partial / name)
@@ -126,12 +132,13 @@ def _write(stores: list[Path], first: zarr.Group, out: Path, overwrite: bool, fu
                                      dimension_names=("y", "x"))
             arr[...] = values
             arr.attrs["dfd"] = provenance
-        meta = dict(first.attrs["dfd"])
+        meta = {key: value for key, value in dict(first.attrs["dfd"]).items()
+                if key not in ("publishing",)}
         meta.update(arrays={name: provenance for name in arrays}, fused_from=provenance["inputs"],
                     depth_unit=unit, complete=True)
         group.attrs["ome"] = first.attrs.get("ome", {})
         group.attrs["dfd"] = meta
-        st.commit(partial, out)
+        writer.commit()
     except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)
+        writer.abandon()
         raise

@@ -41,14 +41,29 @@ from pipeline.config import PipelineConfig
 from pipeline.errors import InputError
 from pipeline.methods.base import intensity_scale
 from pipeline.progress import Progress
-from pipeline.store.layout import OutputSpec, StagedOutputs, open_store, stack_manifest
+from pipeline.store.layout import (
+    OutputSpec,
+    StagedOutputs,
+    open_store,
+    stack_manifest,
+    store_array,
+    writing,
+)
 from pipeline.store.manifest import StructuredManifest
+
+MIN_SIDE = 8  # phase correlation and the feature search need a few pixels each way
 
 
 def run_register(store: str | Path, config: PipelineConfig, quiet: bool = False
                  ) -> dict[str, Any]:
     """Estimate the transforms, warp and crop every frame, write ``registered``."""
     store = Path(store)
+    open_store(store)
+    with writing(store, "dfd register"):
+        return _run_register(store, config, quiet)
+
+
+def _run_register(store: Path, config: PipelineConfig, quiet: bool) -> dict[str, Any]:
     group = open_store(store)
     if isinstance(stack_manifest(group), StructuredManifest):
         raise InputError(str(store), "a structured-light acquisition is not registered: its "
@@ -58,6 +73,9 @@ def run_register(store: str | Path, config: PipelineConfig, quiet: bool = False
     n, h, w = frames.shape
     params, separations = config.register.params(), config.register.separations
     reference = config.register.reference
+    if min(h, w) < MIN_SIDE:
+        raise InputError("frames", f"{h}×{w} px: too small to register (frames need at least "
+                                   f"{MIN_SIDE} px on each side)")
     if reference is not None and not 0 <= reference < n:
         raise InputError("register.reference", f"must be a frame index in [0, {n - 1}]")
     progress = Progress("register", 3, "steps", quiet)
@@ -72,6 +90,9 @@ def run_register(store: str | Path, config: PipelineConfig, quiet: bool = False
         raise InputError("register", str(e)) from None
     progress.advance()
     hh, ww = crop[0].stop - crop[0].start, crop[1].stop - crop[1].start
+    if hh < 1 or ww < 1:
+        raise InputError("register", "the aligned frames share no common area; check "
+                                     "register.model and the stack")
     if hh * ww < 0.25 * h * w:
         progress.note(f"warning: the frames share only {hh}×{ww} of {h}×{w} px; "
                       "check the transforms in the `registered` attributes")
@@ -79,8 +100,8 @@ def run_register(store: str | Path, config: PipelineConfig, quiet: bool = False
     warped = np.stack([registered_frame(data[k], result.transforms[k], crop, cv2.INTER_CUBIC)
                        for k in range(n)])
     color = None
-    if "color" in group:
-        src = group["color"]
+    src = store_array(group, "color")
+    if src is not None:
         color = np.stack([registered_frame(np.asarray(src[k]), result.transforms[k], crop,
                                            cv2.INTER_CUBIC) for k in range(n)])
     progress.advance()
