@@ -43,6 +43,26 @@ OPERATIONS: dict[str, dict[str, str]] = {
         "taichi": "kernels.mrf.taichi:solve",
         "opencl": "kernels.mrf.opencl:solve",
     },
+    "stereo_cost_volume": {
+        "numpy": "kernels.stereo.reference:cost_volume",
+        "taichi": "kernels.stereo.taichi:cost_volume",
+        "opencl": "kernels.stereo.opencl:cost_volume",
+    },
+    "stereo_match": {
+        "numpy": "kernels.stereo.reference:match",
+        "taichi": "kernels.stereo.taichi:match",
+        "opencl": "kernels.stereo.opencl:match",
+    },
+    "defocus_map": {
+        "numpy": "kernels.defocus_map.reference:defocus_map",
+        "taichi": "kernels.defocus_map.taichi:defocus_map",
+        "opencl": "kernels.defocus_map.opencl:defocus_map",
+    },
+    "fit_stripes": {
+        "numpy": "kernels.structured_light.reference:fit_stripes",
+        "taichi": "kernels.structured_light.taichi:fit_stripes",
+        "opencl": "kernels.structured_light.opencl:fit_stripes",
+    },
 }
 
 # What ``auto`` resolves to, fastest first (measured by ``dfd bench``, benchmarks/RESULTS.md).

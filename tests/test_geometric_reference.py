@@ -6,6 +6,7 @@ from scipy import ndimage
 
 from kernels.fusion import fuse_pair_depths
 from kernels.geometric import reference as geo
+from kernels.optics import default_k
 from kernels.scale_space import BlurBank, blur, blur_levels, gaussian_kernel, kernel_variance
 
 
@@ -128,8 +129,8 @@ def test_bank_must_cover_the_search():
 
 def test_k_pairs_and_default_k():
     assert geo.k_pairs(5, 2) == [(0, 2), (1, 3), (2, 4)]
-    assert geo.default_k(13) == 5  # round(0.35 * 13 = 4.55): middle of the first 30-40 %
-    assert geo.default_k(3) == 1
+    assert default_k(13) == 5  # round(0.35 * 13 = 4.55): middle of the first 30-40 %
+    assert default_k(3) == 1
     with pytest.raises(ValueError):
         geo.k_pairs(3, 3)
 

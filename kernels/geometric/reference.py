@@ -41,7 +41,6 @@ Windows and blurs use half-sample symmetric edges, so a tile computed with a hal
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -449,8 +448,3 @@ def k_pairs(n_frames: int, k: int) -> list[tuple[int, int]]:
     if not 1 <= k < n_frames:
         raise ValueError(f"k must be in [1, {n_frames - 1}] for {n_frames} frames, got {k}")
     return [(i, i + k) for i in range(n_frames - k)]
-
-
-def default_k(n_frames: int) -> int:
-    """The paper's advice (§4): K about the middle of the first 30-40 % of N."""
-    return max(1, min(n_frames - 1, math.floor(0.35 * n_frames + 0.5)))

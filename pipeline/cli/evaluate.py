@@ -1,8 +1,12 @@
-"""``dfd eval STORE --gt FILE``: RMS (Eq. 39), MAE and valid fraction as JSON."""
+"""``dfd eval STORE --gt FILE``: RMS (Eq. 39), MAE and valid fraction as JSON.
+
+``--array blur`` (single images, CONTRACT §4) adds the blur-map errors of
+:func:`kernels.defocus_map.metrics.blur_errors`: at the edges of ``blur_edges``, as shares of
+the true σ range, and normalised as for the RTF data set.
+"""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import click
@@ -19,15 +23,30 @@ def evaluate(store: Path, gt: Path, name: str, plot: Path | None) -> None:
     """Print RMS (Eq. 39), MAE and valid fraction as JSON."""
     import numpy as np
 
-    from pipeline.stages.evaluate import depth_metrics, load_ground_truth, plot_column_profile
-    from pipeline.store.layout import dfd_attrs, open_store, require_array
+    from pipeline.stages.evaluate import (
+        depth_metrics,
+        json_metrics,
+        load_ground_truth,
+        plot_column_profile,
+    )
+    from pipeline.store.atomic import check_output_file
+    from pipeline.store.layout import dfd_attrs, open_store, read_array, require_array
 
+    if plot is not None:
+        check_output_file(plot, outside=store)
     group = open_store(store)
-    arr = require_array(group, name)
-    estimate = np.asarray(arr[...], dtype=np.float64)
-    truth = load_ground_truth(gt, estimate.shape, arr.attrs.get("dfd", {}).get("crop"))
+    crop = require_array(group, name).attrs.get("dfd", {}).get("crop")
+    estimate = np.asarray(read_array(group, name), dtype=np.float64)
+    truth = load_ground_truth(gt, estimate.shape, crop)
     metrics = depth_metrics(estimate, truth)
     metrics["unit"] = dfd_attrs(group).get("depth_unit")
+    if name.split("/")[-1] == "blur":
+        from kernels.defocus_map.metrics import blur_errors
+
+        sparse_name = name[: -len("blur")] + "blur_edges"
+        sparse = np.asarray(group[sparse_name][...]) if sparse_name in group else None
+        metrics.update(blur_errors(estimate, truth, sparse))
+        metrics["unit"] = "px"
     if plot is not None:
         plot_column_profile(estimate, truth, metrics["unit"], plot)
-    click.echo(json.dumps(metrics))
+    click.echo(json_metrics(metrics))

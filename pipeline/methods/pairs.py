@@ -9,8 +9,8 @@ from typing import Any
 import numpy as np
 
 from kernels.fusion import fuse_pair_depths
-from kernels.geometric.reference import default_k, k_pairs
-from kernels.optics import Sweep, max_abs_delta_sigma
+from kernels.geometric.reference import k_pairs
+from kernels.optics import Sweep, default_k, max_abs_delta_sigma
 from pipeline.config.sections import DepthConfig, FusionConfig
 from pipeline.errors import InputError, optics_errors
 from pipeline.store.manifest import FocusSweep

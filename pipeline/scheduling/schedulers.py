@@ -9,14 +9,21 @@
 
 Tile tasks are idempotent (a tile is recomputed and rewritten whole), so retries are safe.
 Kernel threads default to the cores left per worker thread, so workers × threads ≤ cores.
+Worker processes this run starts (``processes``, ``local_cluster``) die with it
+(:func:`die_with_parent`); and a worker that outlives its run anyway writes nothing, because
+every tile write first checks that the run still holds the store
+(:class:`pipeline.store.layout.StagedOutputs`).
 """
 
 from __future__ import annotations
 
 import os
+import sys
+import time
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import dask
@@ -40,38 +47,48 @@ def available_cores() -> int:
         return os.cpu_count() or 1
 
 
-@dataclass(frozen=True)
-class Scheduling:
-    scheduler: str = "sync"
-    workers: int = 1
-    local_cluster: int | None = None
-    address: str | None = None
-    scheduler_file: str | None = None
-    retries: int = 3
+def kernel_threads(schedule: ScheduleConfig, requested: int | None,
+                   serialised: bool = False) -> int:
+    """Threads per kernel call: ``requested``, or the cores each concurrent call can have.
 
-    @classmethod
-    def from_config(cls, cfg: ScheduleConfig) -> Scheduling:
-        """A cluster address, scheduler file or local cluster means ``distributed``."""
-        distributed = cfg.local_cluster or cfg.address or cfg.scheduler_file
-        return cls("distributed" if distributed else cfg.scheduler,
-                   cfg.local_cluster or cfg.workers, cfg.local_cluster, cfg.address,
-                   cfg.scheduler_file, cfg.retries)
+    Threads of one process whose kernel calls take turns (``serialised`` backends) share all
+    cores. On a remote cluster this machine's cores say nothing about the workers', so kernels
+    run single-threaded there unless ``requested``: give workers one thread per core.
+    """
+    if requested:
+        return int(requested)
+    kind = schedule.kind
+    if kind == "distributed" and not schedule.local_cluster:
+        return 1
+    concurrent = schedule.worker_count
+    if kind == "sync" or (kind == "threads" and serialised):
+        concurrent = 1
+    return max(1, available_cores() // concurrent)
 
-    def kernel_threads(self, requested: int | None, serialised: bool = False) -> int:
-        """Threads per kernel call: ``requested``, or the cores each concurrent call can have.
 
-        Threads of one process whose kernel calls take turns (``serialised`` backends) share
-        all cores. On a remote cluster this machine's cores say nothing about the workers', so
-        kernels run single-threaded there unless ``requested``: give workers one thread per core.
-        """
-        if requested:
-            return int(requested)
-        if self.scheduler == "distributed" and not self.local_cluster:
-            return 1
-        concurrent = self.workers
-        if self.scheduler == "sync" or (self.scheduler == "threads" and serialised):
-            concurrent = 1
-        return max(1, available_cores() // concurrent)
+def die_with_parent(parent: int) -> None:
+    """Make this worker process die when ``parent`` (the process that started it) does.
+
+    Linux: the parent-death signal, ``prctl(PR_SET_PDEATHSIG, SIGKILL)``; elsewhere a daemon
+    thread that watches the parent's id. A parent already gone ends the process at once.
+    """
+    import signal
+
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1: SET_PDEATHSIG
+    else:  # pragma: no cover - not Linux
+        import threading
+
+        def watch() -> None:
+            while os.getppid() == parent:
+                time.sleep(0.5)
+            os._exit(1)
+
+        threading.Thread(target=watch, daemon=True).start()
+    if os.getppid() != parent:
+        os._exit(1)
 
 
 class _TaskProgress(Callback):
@@ -89,7 +106,7 @@ class _TaskProgress(Callback):
 def run_tasks(
     task: Callable[[Any], Any],
     items: Sequence[Any],
-    scheduling: Scheduling,
+    schedule: ScheduleConfig,
     progress: Progress,
     setup: Callable[[], Any] | None = None,
 ) -> list[Any]:
@@ -99,7 +116,7 @@ def run_tasks(
     """
     if not items:
         return []
-    if scheduling.scheduler == "sync":
+    if schedule.kind == "sync":
         if setup:
             setup()
         if isinstance(task, StagedTask):
@@ -109,13 +126,15 @@ def run_tasks(
             results.append(task(item))
             progress.advance()
         return results
-    if scheduling.scheduler == "distributed":
-        return _run_distributed(task, items, scheduling, progress, setup)
+    if schedule.kind == "distributed":
+        return _run_distributed(task, items, schedule, progress, setup)
     wrapped = _WithSetup(task, setup)
     delayed = [dask.delayed(wrapped, pure=False)(item) for item in items]
+    extra = ({"initializer": partial(die_with_parent, os.getpid())}
+             if schedule.kind == "processes" else {})
     with _TaskProgress(progress, {d.key for d in delayed}):
-        return list(dask.compute(*delayed, scheduler=scheduling.scheduler,
-                                 num_workers=scheduling.workers))
+        return list(dask.compute(*delayed, scheduler=schedule.kind,
+                                 num_workers=schedule.worker_count, **extra))
 
 
 @dataclass(frozen=True)
@@ -131,28 +150,32 @@ class _WithSetup:
         return self.task(item)
 
 
-def _run_distributed(task: Callable[[Any], Any], items: Sequence[Any], scheduling: Scheduling,
+def _run_distributed(task: Callable[[Any], Any], items: Sequence[Any], schedule: ScheduleConfig,
                      progress: Progress, setup: Callable[[], Any] | None) -> list[Any]:
     import logging
 
     from distributed import Client, LocalCluster, as_completed
     from distributed.diagnostics.plugin import WorkerPlugin
 
+    parent = None if (schedule.address or schedule.scheduler_file) else os.getpid()
+
     class KernelSetup(WorkerPlugin):
         name = "dfd-kernel-setup"
 
         def setup(self, worker: Any) -> None:
+            if parent is not None and os.getppid() == parent:  # a LocalCluster of this run
+                die_with_parent(parent)
             if setup is not None:
                 setup()
 
     cluster = None
     try:
-        if scheduling.address:
-            client = Client(scheduling.address, timeout=30)
-        elif scheduling.scheduler_file:
-            client = Client(scheduler_file=scheduling.scheduler_file, timeout=30)
+        if schedule.address:
+            client = Client(schedule.address, timeout=30)
+        elif schedule.scheduler_file:
+            client = Client(scheduler_file=schedule.scheduler_file, timeout=30)
         else:
-            cluster = LocalCluster(n_workers=scheduling.workers, threads_per_worker=1,
+            cluster = LocalCluster(n_workers=schedule.worker_count, threads_per_worker=1,
                                    processes=True, dashboard_address="127.0.0.1:0",
                                    silence_logs=logging.ERROR)
             client = Client(cluster)
@@ -161,7 +184,7 @@ def _run_distributed(task: Callable[[Any], Any], items: Sequence[Any], schedulin
     try:
         progress.note(f"Dask dashboard: {client.dashboard_link}")
         client.register_plugin(KernelSetup())
-        futures = client.map(task, list(items), pure=False, retries=scheduling.retries)
+        futures = client.map(task, list(items), pure=False, retries=schedule.retries)
         results = {}
         for future in as_completed(futures):
             results[future.key] = future.result()

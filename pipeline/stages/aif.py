@@ -10,15 +10,16 @@ frame each pixel came from. Methods (:mod:`kernels.aif`):
 - ``pick``: each pixel from the frame at its depth-from-focus index, blended at seams;
 - ``argmax``: the plain per-pixel pick of the frame with the largest Laplacian energy.
 
-The output goes through ``_staging/aif`` and is moved into place when complete. The stage
-works on the whole stack in memory (float32 luminance, colour, and their wavelet
+The output goes through ``_staging/aif-<generation>`` and is published in one step when
+complete (an ``aif_index`` from an earlier ``pick`` or ``argmax`` run is dropped with it). The
+stage works on the whole stack in memory (float32 luminance, colour, and their wavelet
 coefficients), not tile by tile.
 """
 
 from __future__ import annotations
 
-import shutil
 import time
+import warnings
 from dataclasses import asdict
 from datetime import UTC, datetime
 from pathlib import Path
@@ -31,21 +32,22 @@ from kernels.focus import depth_from_focus
 from kernels.noise import stack_noise_sigma
 from pipeline import __version__
 from pipeline.config import PipelineConfig
+from pipeline.config.sections import AifConfig
 from pipeline.errors import InputError
-from pipeline.methods.base import intensity_scale
+from pipeline.methods.base import StackContext, intensity_scale
 from pipeline.progress import Progress
 from pipeline.stages.depth import input_array, input_provenance
 from pipeline.store.layout import (
     OutputSpec,
     StagedOutputs,
-    dfd_attrs,
     open_store,
     stack_manifest,
-    update_dfd_attrs,
+    store_array,
+    writing,
 )
 from pipeline.store.manifest import FocusSweep
 
-METHODS = ("sr", "pick", "argmax")
+METHODS = AifConfig.METHODS
 
 
 def focus_index(lum: np.ndarray, manifest: FocusSweep, config: PipelineConfig) -> np.ndarray:
@@ -55,13 +57,20 @@ def focus_index(lum: np.ndarray, manifest: FocusSweep, config: PipelineConfig) -
     return peak.index.astype(np.float32)
 
 
-def run_aif(store: str | Path, config: PipelineConfig, method: str = "sr",
+def run_aif(store: str | Path, config: PipelineConfig, method: str | None = None,
             quiet: bool = False) -> dict[str, Any]:
-    """Fuse the stack of ``store`` into ``aif`` by ``method``."""
+    """Fuse the stack of ``store`` into ``aif`` by ``method`` (default ``aif.method``)."""
+    method = method or config.aif.method
     if method not in METHODS:
         raise InputError("--method", f"unknown all-in-focus method {method!r} "
                                      f"(known: {', '.join(METHODS)})")
     store = Path(store)
+    open_store(store)
+    with writing(store, "dfd aif"):
+        return _run_aif(store, config, method, quiet)
+
+
+def _run_aif(store: Path, config: PipelineConfig, method: str, quiet: bool) -> dict[str, Any]:
     group = open_store(store)
     params, blend = config.aif.params(), config.aif.blend_sigma
     source = input_array(group, config.aif.input or config.depth.input)
@@ -72,16 +81,20 @@ def run_aif(store: str | Path, config: PipelineConfig, method: str = "sr",
     raw = np.asarray(frames[...])
     scale = np.float32(intensity_scale(raw.dtype))
     lum = raw.astype(np.float32) * scale
-    color = (np.asarray(group[color_name][...]).astype(np.float32) * scale
-             if color_name in group else None)
+    color_array = store_array(group, color_name)
+    color = (np.asarray(color_array[...]).astype(np.float32) * scale
+             if color_array is not None else None)
     index = None
     threads = config.depth.threads
     if method == "sr":
-        fused = fuse_sparse(lum, params, color, threads)
+        with warnings.catch_warnings():  # small frames: PyWavelets warns of edge effects
+            warnings.filterwarnings("ignore", message="Level value of", category=UserWarning)
+            fused = fuse_sparse(lum, params, color, threads)
     elif method == "pick":
         manifest = stack_manifest(group)
         if not isinstance(manifest, FocusSweep):
             raise InputError("--method", "pick needs a focus sweep")
+        StackContext(frames, manifest).need_neighbours("--method pick")
         index = focus_index(lum, manifest, config)
         fused = fuse_pick(lum, index, blend, color)
     else:
@@ -113,12 +126,7 @@ def run_aif(store: str | Path, config: PipelineConfig, method: str = "sr",
                        {"blend_sigma": blend} if method == "pick" else {"radius": 2}),
         **input_provenance(group, source),
     }
-    group = staged.finalize(1, provenance)
-    if index is None and "aif_index" in group:  # a stale index from an earlier method
-        shutil.rmtree(store / "aif_index")
-        arrays = dict(dfd_attrs(group).get("arrays", {}))
-        arrays.pop("aif_index", None)
-        update_dfd_attrs(group, arrays=arrays)
+    staged.finalize(1, provenance)
     progress.advance()
     return {"store": str(store), "method": method, "shape": list(out.shape),
             "seconds": time.perf_counter() - start, "input": source}
