@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 OUT ?= out
 export DFD_CACHE_DIR ?= $(CURDIR)/.cache
 
-.PHONY: setup test test-fast demo accuracy bench bench-scaling bench-mesh bench-real bench-all \
+.PHONY: setup test test-fast demo accuracy bench bench-e2e bench-scaling bench-mesh bench-real bench-all \
 	big-scan big-run real lint clean datasets dataset report
 
 setup: $(STAMP)
@@ -63,7 +63,7 @@ clean:
 # Issue 5: a 13 × 8192 × 8192 uint16 scan (1.7 GB; not committed), and the end-to-end run with
 # peak memory measured from outside. BIG_DEPTH_ARGS passes options to `dfd depth`.
 BIG := datasets/generated/big-8k
-BIG_DEPTH_ARGS ?= --scheduler threads --workers 2
+BIG_DEPTH_ARGS ?=
 big-scan: setup
 	@test -f $(BIG)/dump/ground_truth_depth.npy || $(DFD) simulate --out $(BIG)/dump \
 	  --size 8192x8192 --frames 13 --mosaic 4 --texture gravel --overwrite
@@ -77,6 +77,12 @@ ACCURACY_ARGS ?= --table2
 accuracy: setup
 	$(PY) -m benchmarks.accuracy $(ACCURACY_ARGS)
 	$(PY) -m benchmarks.accuracy --method mrf --out benchmarks/ACCURACY_MRF.md
+
+# Whole processes: dfd ingest + dfd depth against benchmarks/plain_opencv_dfd.py on 13 × 640×480,
+# 2048² and 4096² renders; writes benchmarks/E2E.md. E2E_ARGS="--sizes 640x480 --repeats 1".
+E2E_ARGS ?=
+bench-e2e: setup
+	$(PY) -m benchmarks.e2e $(E2E_ARGS)
 
 # Chunked vs in-memory throughput, workers, tile size; writes benchmarks/SCALING.md.
 bench-scaling: setup
@@ -94,7 +100,7 @@ bench-real: setup
 # Every kernel benchmark and accuracy table, one after the other (never in parallel: they time).
 # The large scan (`make big-run`, benchmarks/LARGE.md) is not in it.
 bench-all: setup
-	$(MAKE) --no-print-directory -j1 bench accuracy bench-scaling bench-mesh bench-real
+	$(MAKE) --no-print-directory -j1 bench bench-e2e accuracy bench-scaling bench-mesh bench-real
 
 # Dataset runs (README "Dataset runs"): one descriptor per dataset in datasets/, one output
 # folder per dataset in out/datasets/. `dfd run` skips every step whose inputs and parameters

@@ -24,8 +24,6 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from kernels.geometric.reference import default_k
-
 
 class OpticsError(ValueError):
     """An optical parameter or range that no depth can be computed from.
@@ -122,6 +120,45 @@ def _interval_from_blur_difference(lo: float, hi: float) -> tuple[float, float]:
 
 
 @dataclass(frozen=True)
+class PairDepthMap:
+    """Eq. 29 of one pair as plain coefficients, for kernels that know no optics.
+
+    With ``u = Δσ·|Δσ|``:
+
+    - ``thin_lens = False`` (stage sweeps): ``depth = c0 + c1·u``;
+    - ``thin_lens = True``: ``x = c1·u / (1 + √(1 + c1·u))`` (that is ``√(1 + c1·u) − 1``
+      without cancellation) and ``depth = 1 / (c0 − c2·x)``; NaN where ``1 + c1·u < 0`` or the
+      depth is not a positive finite number.
+
+    The thin-lens form is Eq. 28-29 rearranged: with ``C = v1 + v2``, ``c1 = C / (ρ²r0²(v1 −
+    v2))``, ``c2 = 1/C`` and ``c0 = 1/F − 2/C`` (the vergence at ``Δσ = 0``), so that
+    ``1/D = c0 − c2·x`` subtracts nothing of similar size: float32 keeps the depth to a few
+    ulp.
+    """
+
+    thin_lens: bool
+    c0: float
+    c1: float
+    c2: float = 0.0
+
+    def __call__(self, delta_sigma: ArrayLike) -> NDArray[np.float64]:
+        ds = np.asarray(delta_sigma, dtype=np.float64)
+        u = ds * np.abs(ds)
+        if not self.thin_lens:
+            return self.c0 + self.c1 * u
+        t = 1.0 + self.c1 * u
+        with np.errstate(invalid="ignore", divide="ignore"):
+            x = self.c1 * u / (1.0 + np.sqrt(t))
+            depth = 1.0 / (self.c0 - self.c2 * x)
+        bad = ~(t >= 0) | ~np.isfinite(depth) | ~(depth > 0)
+        return np.where(bad, np.nan, depth)
+
+    def as_row(self) -> tuple[float, float, float, float]:
+        """``(kind, c0, c1, c2)``, kind 1 for the thin lens: what the kernels read."""
+        return (1.0 if self.thin_lens else 0.0, self.c0, self.c1, self.c2)
+
+
+@dataclass(frozen=True)
 class ImageDistanceSweep:
     """Frames taken at image distances ``v_k`` through one thin lens."""
 
@@ -178,6 +215,15 @@ class ImageDistanceSweep:
             delta_sigma, self.image_distance_mm[i], self.image_distance_mm[j]
         )
 
+    def depth_map(self, i: int, j: int) -> PairDepthMap:
+        """:meth:`depth_from_delta_sigma` of pair ``(i, j)`` as coefficients (Eq. 29)."""
+        v1, v2 = self.image_distance_mm[i], self.image_distance_mm[j]
+        if v1 == v2:
+            raise OpticsError("frames.image_distance_mm", "a pair needs two different settings")
+        c = v1 + v2
+        return PairDepthMap(True, 1.0 / self.lens.focal_length_mm - 2.0 / c,
+                            c / (self.lens.blur_scale**2 * (v1 - v2)), 1.0 / c)
+
     def focus_depths(self) -> NDArray[np.float64]:
         """The object distance in focus in each frame."""
         return self.lens.in_focus_depth(self.image_distance_mm)
@@ -228,6 +274,13 @@ class StageSweep:
             raise OpticsError("frames.stage_z", "a pair needs two different stage positions")
         ds = np.asarray(delta_sigma, dtype=np.float64)
         return 0.5 * (zi + zj) - ds * np.abs(ds) / (2.0 * self.blur_slope**2 * (zi - zj))
+
+    def depth_map(self, i: int, j: int) -> PairDepthMap:
+        """:meth:`depth_from_delta_sigma` of pair ``(i, j)`` as coefficients (Eq. 29)."""
+        zi, zj = self.stage_z[i], self.stage_z[j]
+        if zi == zj:
+            raise OpticsError("frames.stage_z", "a pair needs two different stage positions")
+        return PairDepthMap(False, 0.5 * (zi + zj), -1.0 / (2.0 * self.blur_slope**2 * (zi - zj)))
 
     def focus_depths(self) -> NDArray[np.float64]:
         return np.asarray(self.stage_z, dtype=np.float64)
@@ -469,6 +522,11 @@ def _sweep_over(lens: ThinLens, lo: float, hi: float, frames: int) -> ImageDista
     return ImageDistanceSweep(lens, tuple(float(x) for x in 1.0 / s))
 
 
+def default_k(n_frames: int) -> int:
+    """The paper's advice (§4): K about the middle of the first 30-40 % of N."""
+    return max(1, min(n_frames - 1, math.floor(0.35 * n_frames + 0.5)))
+
+
 def plan_dfd_sweeps(lens: ThinLens, depth_range_mm: tuple[float, float],
                     max_range_blur_px: float = 8.0, neighbour_blur_px: float = 0.7,
                     min_blur_difference_px: float = 4.0) -> tuple[DfdSweepPlan, ...]:
@@ -481,7 +539,7 @@ def plan_dfd_sweeps(lens: ThinLens, depth_range_mm: tuple[float, float],
       in ``1/v``; the fewest frames whose neighbour blur is at most ``neighbour_blur_px``.
     - **K.** §4: the blur difference of pairs ``(i, i + K)`` grows with ``K`` and a small ``K``
       cannot guarantee accuracy; the paper's advice is ``K`` at 30-40 % of ``N``
-      (:func:`kernels.geometric.reference.default_k`). ``K`` starts there and grows until every
+      (:func:`default_k`). ``K`` starts there and grows until every
       pair's Δσ span over the range, ``β − α``, reaches ``min_blur_difference_px`` (a search
       that resolves Δσ to ``δ`` px tells ``(β − α)/δ`` depths apart). Where even ``K = N − 1``
       falls short, the range is too shallow for this aperture: ``enough_blur_difference`` is

@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from kernels.geometric.reference import default_k
 from kernels.optics import (
     OpticsError,
     ThinLens,
     circle_of_confusion_mm,
+    default_k,
     depth_of_field,
     hyperfocal_distance,
     lens_with_f_number,

@@ -169,7 +169,8 @@ def depth_runs(dumps, tmp_path_factory):
     a, _ = dumps
     root = tmp_path_factory.mktemp("fault-depth")
     template = ingest(a, root / "template.zarr", tile=32, quiet=True)
-    assert run_cli("depth", "-q", template, "--backend", "numpy", "--k", "3") == 0
+    assert run_cli("depth", "-q", template, "--backend", "numpy", "--k", "3",
+                   "--set", "geometric.keep_intermediates=true") == 0
     reference = root / "reference.zarr"
     shutil.copytree(template, reference)
     assert run_cli("depth", "-q", reference, "--backend", "numpy", "--method", "dff") == 0

@@ -347,7 +347,8 @@ def test_resume_finishes_or_restarts(workspace, capsys, damage):
 
 def test_a_run_replaces_all_arrays_of_the_previous_run(workspace):
     store = workspace / "s.zarr"
-    assert run_cli("depth", "-q", store, "--backend", "numpy", "--k", "3") == 0
+    assert run_cli("depth", "-q", store, "--backend", "numpy", "--k", "3",
+                   "--set", "geometric.keep_intermediates=true") == 0
     assert "pairs/depth" in zarr.open_group(store, mode="r")
     assert run_cli("depth", "-q", store, "--method", "dff") == 0
     g = zarr.open_group(store, mode="r")
