@@ -24,14 +24,26 @@ that *focus curve* peaks:
   and the median removes the outliers a small window lets through; it weighs every pixel's
   estimate equally, where a larger window would let the highest-contrast pixels pull the peak.
 
-- **Confidence** from the peak's prominence over the rest of the curve:
-  ``p = (F_peak − F_mean − κ·F_noise) / F_peak`` clipped to ``[0, 1]``, where ``F_mean`` is the
-  curve's mean over all frames and ``F_noise`` what the measure gives on pure sensor noise. On
-  noise alone the peak exceeds the mean by about half of ``F_noise``, so ``p`` is 0 there; a
-  sharp, high peak gives ``p`` near 1. A peak on the first or last frame only bounds
-  the depth (the surface may be in focus beyond the sweep), so ``p`` is halved there. The
-  confidence is ``p`` times the share of the 5 × 5 neighbourhood whose own peak lies within one
-  frame of the aggregated one (agreement).
+- **Confidence**, the product of three terms, each in ``[0, 1]``:
+
+  - *prominence* over the rest of the curve,
+    ``p = (F_peak − F_mean − κ·F_noise) / F_peak``, where ``F_mean`` is the curve's mean over
+    all frames and ``F_noise`` what the measure gives on pure sensor noise. On noise alone the
+    peak exceeds the mean by about half of ``F_noise``, so ``p`` is 0 there; a sharp, high peak
+    gives ``p`` near 1. A peak on the first or last frame only bounds the depth (the surface
+    may be in focus beyond the sweep), so ``p`` is halved there.
+  - *uniqueness* ``u = 1 − F_second / F_peak``, where ``F_second`` is the curve's largest value
+    more than ``peak_separation`` frames from the peak. A focus curve has one peak; a second
+    one as high means the evidence is split: noise alone (the largest of many noisy values is
+    barely above the next), a window across a depth edge (both depths are in focus in some
+    frame), or an untextured pixel beside an edge, whose curve peaks twice, when the edge's
+    blur reaches it from either side of focus.
+  - *agreement*: the share of the 5 × 5 neighbourhood whose own peak lies within one frame of
+    the aggregated one.
+
+  A pixel whose 5 × 5 neighbourhood of raw peaks is spread by more than ``max_spread`` frames
+  (interquartile range / 1.349, the standard deviation of a normal distribution) straddles a
+  depth edge: which side it belongs to is not decided by its data, and its confidence is 0.
 
 The ``*_reference`` functions are the plain NumPy definitions; :func:`focus_measure` is the
 OpenCV implementation the pipeline uses, tested against them.
@@ -59,11 +71,13 @@ class FocusParams:
     """Parameters of depth from focus (defaults tuned on rendered stacks, see README)."""
 
     measure: str = "sml"
-    window_sigma: float = 0.8
+    window_sigma: float = 1.2
     fit: str = "gaussian"
     fit_points: int = 5
     median_passes: int = 2
     noise_weight: float = 1.0
+    peak_separation: int = 3
+    max_spread: float = 2.0
     min_confidence: float = 0.1
 
     def __post_init__(self) -> None:
@@ -78,9 +92,12 @@ class FocusParams:
             raise ValueError(f"median_passes must be >= 0, got {self.median_passes}")
         if self.fit_points not in (3, 5):
             raise ValueError(f"fit_points must be 3 or 5, got {self.fit_points}")
+        if self.peak_separation < 1:
+            raise ValueError(f"peak_separation must be >= 1 frame, got {self.peak_separation}")
+        if not self.max_spread > 0:
+            raise ValueError(f"max_spread must be > 0 frames, got {self.max_spread}")
         if not (0 <= self.min_confidence < 1):
             raise ValueError(f"min_confidence must be in [0, 1), got {self.min_confidence}")
-
 
     @property
     def window_radius(self) -> int:
@@ -94,9 +111,9 @@ def window_radius(sigma: float) -> int:
 
 def halo(params: FocusParams) -> int:
     """Pixels a tile must read beyond its edge: the 3×3 stencil, the window, the 5 × 5
-    medians, and the 5 × 5 agreement box that compares raw peaks with the medians."""
-    return 1 + params.window_radius + 2 * params.median_passes + (2 if params.median_passes
-                                                                  else 0)
+    medians, and the 5 × 5 boxes of the spread and of the agreement, which read raw peaks
+    around the medians."""
+    return 1 + params.window_radius + 2 * params.median_passes + 2
 
 
 # --- plain NumPy definitions ---------------------------------------------------------------
@@ -287,10 +304,22 @@ def focus_peak(
     index = _to_index(position, x)
     base = np.mean(vol, axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
-        conf = (f0 - base - params.noise_weight * floor) / f0
-    conf = np.clip(np.nan_to_num(conf), 0.0, 1.0)
-    conf = np.where((k0 == 0) | (k0 == n - 1), 0.5 * conf, conf)
+        prominence = (f0 - base - params.noise_weight * floor) / f0
+        uniqueness = 1.0 - second_peak(vol, k0, params.peak_separation) / f0
+    prominence = np.clip(np.nan_to_num(prominence), 0.0, 1.0)
+    prominence = np.where((k0 == 0) | (k0 == n - 1), 0.5 * prominence, prominence)
+    conf = prominence * np.clip(np.nan_to_num(uniqueness), 0.0, 1.0)
     return FocusPeak(position, index, k0, conf)
+
+
+def second_peak(volume: NDArray, argmax: NDArray, separation: int) -> NDArray[np.float64]:
+    """Per pixel, the curve's largest value more than ``separation`` frames from ``argmax``
+    (0 where no frame is that far)."""
+    out = np.zeros(argmax.shape, np.float64)
+    for k in range(volume.shape[0]):
+        far = np.abs(argmax - k) > separation
+        np.maximum(out, np.where(far, volume[k], 0.0), out=out)
+    return out
 
 
 def _to_index(position: NDArray, x: NDArray) -> NDArray[np.float64]:
@@ -301,16 +330,29 @@ def _to_index(position: NDArray, x: NDArray) -> NDArray[np.float64]:
     return np.interp(position, x, order)
 
 
+def window_spread(index: NDArray) -> NDArray[np.float64]:
+    """Robust spread of each 5 × 5 neighbourhood: its interquartile range / 1.349 (the
+    standard deviation of a normal distribution). Edges replicate."""
+    p = np.pad(np.asarray(index, np.float64), 2, mode="edge")
+    windows = np.lib.stride_tricks.sliding_window_view(p, (5, 5)).reshape(*index.shape, 25)
+    # the quartiles of 25 values are the 7th and 19th smallest
+    q = np.partition(windows, (6, 18), axis=-1)
+    return (q[..., 18] - q[..., 6]) / 1.349
+
+
 def aggregate_peaks(peak: FocusPeak, positions: NDArray, params: FocusParams) -> FocusPeak:
-    """Median-filter the peak index (``median_passes`` 5 × 5 passes) and weigh the confidence
-    by agreement: the share of the 5 × 5 neighbourhood within one frame of the result.
+    """Median-filter the peak index (``median_passes`` 5 × 5 passes), weigh the confidence by
+    agreement (the share of the 5 × 5 neighbourhood within one frame of the result), and
+    refuse pixels whose neighbourhood is spread by more than ``max_spread`` frames.
 
     Edges replicate (OpenCV's median rule), so a tile with :func:`halo` equals the whole image.
     """
-    if params.median_passes == 0:
-        return peak
     x = np.asarray(positions, dtype=np.float64)
     raw = peak.index.astype(np.float32)
+    straddles = window_spread(raw) > params.max_spread
+    if params.median_passes == 0:
+        return FocusPeak(peak.position, peak.index, peak.argmax,
+                         np.where(straddles, 0.0, peak.confidence))
     index = raw
     for _ in range(params.median_passes):
         index = cv2.medianBlur(index, 5)
@@ -319,7 +361,8 @@ def aggregate_peaks(peak: FocusPeak, positions: NDArray, params: FocusParams) ->
                               borderType=cv2.BORDER_REPLICATE)
     index = index.astype(np.float64)
     position = np.interp(index, np.arange(len(x), dtype=np.float64), x)
-    return FocusPeak(position, index, peak.argmax, peak.confidence * agreement)
+    conf = np.where(straddles, 0.0, peak.confidence * agreement)
+    return FocusPeak(position, index, peak.argmax, conf)
 
 
 def depth_from_focus(

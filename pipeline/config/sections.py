@@ -325,6 +325,8 @@ class DffConfig:
     fit_points: int = FocusParams.fit_points
     median_passes: int = FocusParams.median_passes
     noise_weight: float = FocusParams.noise_weight
+    peak_separation: int = FocusParams.peak_separation
+    max_spread: float = FocusParams.max_spread
     min_confidence: float = FocusParams.min_confidence
 
     def __post_init__(self) -> None:
