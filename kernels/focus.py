@@ -52,12 +52,13 @@ OpenCV implementation the pipeline uses, tested against them.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from kernels.noise import NoiseModel
 from kernels.scale_space import gaussian_kernel
 
 FloatArray = NDArray[np.float32]
@@ -78,6 +79,7 @@ class FocusParams:
     noise_weight: float = 1.0
     peak_separation: int = 3
     max_spread: float = 2.0
+    scales: int = 1
     min_confidence: float = 0.1
 
     def __post_init__(self) -> None:
@@ -96,12 +98,20 @@ class FocusParams:
             raise ValueError(f"peak_separation must be >= 1 frame, got {self.peak_separation}")
         if not self.max_spread > 0:
             raise ValueError(f"max_spread must be > 0 frames, got {self.max_spread}")
+        if self.scales < 1:
+            raise ValueError(f"scales must be >= 1, got {self.scales}")
         if not (0 <= self.min_confidence < 1):
             raise ValueError(f"min_confidence must be in [0, 1), got {self.min_confidence}")
 
     @property
+    def window_sigmas(self) -> tuple[float, ...]:
+        """The windows tried, finest first: ``window_sigma`` doubled ``scales − 1`` times."""
+        return tuple(self.window_sigma * 2.0**k for k in range(self.scales))
+
+    @property
     def window_radius(self) -> int:
-        return window_radius(self.window_sigma)
+        """Radius of the largest window."""
+        return window_radius(self.window_sigmas[-1])
 
 
 def window_radius(sigma: float) -> int:
@@ -212,14 +222,16 @@ def focus_volume(frames: NDArray, measure: str, sigma: float) -> FloatArray:
     return out
 
 
-def noise_response(measure: str, sigma: float, noise_sigma: float) -> float:
-    """Mean response of a measure to white noise of standard deviation ``noise_sigma``.
+def noise_response(measure: str, sigma: float,
+                   noise_sigma: float | NDArray) -> float | NDArray[np.float64]:
+    """Mean response of a measure to white noise of standard deviation ``noise_sigma`` (a
+    number, or one per pixel).
 
     From the stencils: ``E|N(0, s²)| = s·√(2/π)``; SML sums two terms with ``s² = 6σ²``;
     Tenengrad's two Sobel outputs have variance ``12σ²`` each; a window's variance of noise is
     ``σ²·(1 − Σw²)`` for window weights ``w``.
     """
-    var = float(noise_sigma) ** 2
+    var = np.square(np.asarray(noise_sigma, dtype=np.float64))
     if measure == "sml":
         return 2.0 * np.sqrt(6.0 * var) * np.sqrt(2.0 / np.pi)
     if measure == "tenengrad":
@@ -268,11 +280,12 @@ def focus_peak(
     volume: NDArray,
     positions: NDArray,
     params: FocusParams,
-    noise_sigma: float = 0.0,
+    noise_sigma: float | NDArray = 0.0,
 ) -> FocusPeak:
     """The sub-frame peak of the focus curve at every pixel of an ``(N, H, W)`` volume.
 
-    ``positions`` are the frames' sweep coordinates (monotonic, any spacing). The fit uses
+    ``positions`` are the frames' sweep coordinates (monotonic, any spacing);
+    ``noise_sigma`` is the sensor noise, one value or one per pixel. The fit uses
     ``params.fit_points`` frames around the argmax, shifted inward at the ends of the sweep;
     the vertex is kept within the argmax's neighbours.
     """
@@ -369,12 +382,35 @@ def depth_from_focus(
     frames: NDArray,
     positions: NDArray,
     params: FocusParams,
-    noise_sigma: float = 0.0,
+    noise: float | NoiseModel = 0.0,
 ) -> FocusPeak:
-    """The whole method on one block ``(N, H, W)``: focus volume, peak, aggregation."""
-    volume = focus_volume(frames, params.measure, params.window_sigma)
-    peak = focus_peak(volume, positions, params, noise_sigma)
-    return aggregate_peaks(peak, positions, params)
+    """The whole method on one block ``(N, H, W)``: focus volume, peak, aggregation.
+
+    ``noise`` is the sensor noise's standard deviation, or a :class:`~kernels.noise.NoiseModel`
+    whose noise grows with the intensity: each pixel's is then taken at its mean over the
+    frames, averaged over the measure's window.
+
+    With ``params.scales > 1``, a pixel without a confident peak in the finest window takes
+    the result of the next larger window that has one (each twice the last): weak texture
+    gets a wider look, and strong texture keeps the finest window's detail.
+    """
+    result = None
+    mean = np.mean(frames, axis=0, dtype=np.float32) if isinstance(noise, NoiseModel) else None
+    for sigma in params.window_sigmas:
+        level = replace(params, window_sigma=sigma, scales=1)
+        volume = focus_volume(frames, level.measure, sigma)
+        noise_sigma = noise if mean is None else noise.sigma(_window(mean, sigma))
+        peak = aggregate_peaks(focus_peak(volume, positions, level, noise_sigma), positions,
+                               level)
+        if result is None:
+            result = peak
+            continue
+        take = (result.confidence < params.min_confidence) & (
+            peak.confidence >= params.min_confidence)
+        result = FocusPeak(*(np.where(take, new, old) for new, old in (
+            (peak.position, result.position), (peak.index, result.index),
+            (peak.argmax, result.argmax), (peak.confidence, result.confidence))))
+    return result
 
 
 def argmax_index(frames: NDArray, sigma: float = 0.0, measure: str = "sml") -> NDArray[np.intp]:

@@ -1,8 +1,11 @@
-"""Sensor noise level of a stack, for the confidence floor of the blur search."""
+"""Sensor noise level of a stack, for the confidence floors of the blur search and of depth
+from focus: one standard deviation (:func:`stack_noise_sigma`), or one that grows with the
+intensity, as shot noise does (:func:`stack_noise_model`)."""
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -35,3 +38,57 @@ def stack_noise_sigma(frames: NDArray, max_side: int = 1024) -> float:
     y0, x0 = max(0, (h - max_side) // 2), max(0, (w - max_side) // 2)
     crop = frames[:, y0 : y0 + max_side, x0 : x0 + max_side]
     return min(noise_sigma(f) for f in crop)
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """Noise variance affine in the intensity, ``σ²(I) = read_variance + gain·I``: read noise
+    plus shot noise (Poisson: the variance of ``n`` photo-electrons is ``n``, so in units of
+    the full scale ``gain`` is one over the full-well count), and never below ``min_sigma``,
+    the frame's overall noise (:func:`noise_sigma`): near zero, where the sensor clips, the
+    fit can fall below the noise a focus measure sees."""
+
+    read_variance: float
+    gain: float
+    min_sigma: float = 0.0
+
+    def sigma(self, intensity: NDArray | float) -> NDArray[np.float64]:
+        """The noise standard deviation at ``intensity`` (any shape)."""
+        i = np.maximum(np.asarray(intensity, dtype=np.float64), 0.0)
+        return np.maximum(np.sqrt(self.read_variance + self.gain * i), self.min_sigma)
+
+
+def stack_noise_model(frames: NDArray, max_side: int = 1024, bins: int = 16) -> NoiseModel:
+    """:class:`NoiseModel` of a stack ``(N, H, W)``, fitted on the frame with the least
+    texture (the smallest :func:`noise_sigma`, which is also ``min_sigma``) of a central crop.
+
+    The crop's pixels are put in ``bins`` groups of equal count by their local mean (3 × 3).
+    In each group the noise is the median absolute response to Immerkær's mask over
+    ``0.6745·6`` (a normal's median absolute value is 0.6745 σ, and the mask's weights square
+    to 36); the median keeps the texture that leaks in from counting. ``σ²`` against the
+    group's mean intensity is then fitted by least squares, weighted by the inverse variance
+    of each group's estimate, with both coefficients kept ≥ 0.
+    """
+    _, h, w = frames.shape
+    y0, x0 = max(0, (h - max_side) // 2), max(0, (w - max_side) // 2)
+    crop = np.asarray(frames[:, y0 : y0 + max_side, x0 : x0 + max_side], dtype=np.float64)
+    if min(crop.shape[1:]) < 3:
+        return NoiseModel(0.0, 0.0, 0.0)
+    sigmas = [noise_sigma(f) for f in crop]
+    frame = crop[int(np.argmin(sigmas))]
+    overall = min(sigmas)
+    response = np.abs(ndimage.correlate(frame, _LAPLACIAN_DIFFERENCE, mode="nearest"))[1:-1, 1:-1]
+    mean = ndimage.uniform_filter(frame, 3, mode="nearest")[1:-1, 1:-1]
+    order = np.argsort(mean, axis=None)
+    groups = np.array_split(order, min(bins, order.size))
+    level = np.array([mean.flat[g].mean() for g in groups])
+    var = np.array([(np.median(response.flat[g]) / (0.6745 * 6.0)) ** 2 for g in groups])
+    # the variance of a group's estimate grows with its square; weigh each residual by 1/var
+    weight = 1.0 / np.maximum(var, 1e-20)
+    design = np.stack([np.ones_like(level), level], axis=-1) * np.sqrt(weight)[:, None]
+    (a, b), *_ = np.linalg.lstsq(design, var * np.sqrt(weight), rcond=None)
+    if b < 0:
+        a, b = np.average(var, weights=weight), 0.0
+    elif a < 0:
+        a, b = 0.0, np.sum(weight * var * level) / np.sum(weight * level**2)
+    return NoiseModel(float(a), float(b), overall)

@@ -25,12 +25,14 @@ def _texture(shape, seed=0, smooth=1.0):
     return ndimage.gaussian_filter(rng.random(shape), smooth).astype(np.float32) * 4
 
 
-def _stage_stack(shape=(48, 56), n=15, slope=0.5, seed=0, noise=0.002, tilt=True):
-    """Frames of one texture blurred by ``σ = slope·|k − z*|`` with a tilted ``z*`` plane."""
+def _stage_stack(shape=(48, 56), n=15, slope=0.5, seed=0, noise=0.002, tilt=True, zstar=None):
+    """Frames of one texture blurred by ``σ = slope·|k − z*|`` with a tilted ``z*`` plane (or
+    the given ``zstar``), each pixel blurred by its own σ."""
     sharp = _texture(shape, seed)
     h, w = shape
-    zstar = (2.0 + (n - 5.0) * np.arange(w) / (w - 1))[None].repeat(h, 0) if tilt else \
-        np.full(shape, (n - 1) / 2)
+    if zstar is None:
+        zstar = (2.0 + (n - 5.0) * np.arange(w) / (w - 1))[None].repeat(h, 0) if tilt else \
+            np.full(shape, (n - 1) / 2)
     rng = np.random.default_rng(seed + 1)
     ladder = np.linspace(0, slope * n, 8 * n + 1)
     levels = np.stack([ndimage.gaussian_filter(sharp, s, mode="reflect") for s in ladder])
@@ -111,11 +113,74 @@ def test_confidence_is_low_without_texture_and_high_with_it():
     assert np.mean(blank.confidence < fo.FocusParams().min_confidence) > 0.95
 
 
+def test_a_second_peak_splits_the_confidence():
+    """Two equal peaks 8 frames apart (a window across a depth edge, or an untextured pixel
+    beside a texture edge) leave the confidence near 0; one peak keeps it high."""
+    z = np.arange(21.0)
+    one = np.exp(-((z - 6.0) ** 2) / 2.0) + 0.01
+    two = one + np.exp(-((z - 14.0) ** 2) / 2.0)
+    curves = np.stack([one, two], axis=-1)[:, None, :]
+    conf = fo.focus_peak(curves, z, fo.FocusParams()).confidence[0]
+    assert conf[0] > 0.8 and conf[1] < 0.05
+
+
+def test_pixels_across_a_depth_edge_are_right_or_refused():
+    """A step of 8 frames: the window and stencil of the pixels beside it see both depths.
+    Every pixel reported valid is within a tenth of a frame; only the edge columns go."""
+    zstar = np.full((48, 60), 3.0)
+    zstar[:, 30:] = 11.0
+    frames, _ = _stage_stack((48, 60), zstar=zstar)
+    params = fo.FocusParams()
+    peak = fo.depth_from_focus(frames, np.arange(len(frames), dtype=float), params, 0.002)
+    valid = peak.confidence >= params.min_confidence
+    assert np.abs(peak.position - zstar)[valid].max() < 0.1
+    assert valid[:, np.r_[0:27, 33:60]].mean() > 0.97
+
+
+@pytest.mark.parametrize("full_well", [1000.0, 100.0])
+def test_sensor_noise_alone_is_never_valid(full_well):
+    """A flat scene, half dark and half bright, with Poisson-limited noise: no texture, so no
+    pixel may get a depth. The noise model gives each half its own noise level (one global
+    level, the dark half's mostly, lets 4 of the bright pixels through at 100 e⁻), and the
+    prominence alone, as depth from focus had it before the uniqueness term, lets about
+    0.5 % of all pixels through."""
+    from kernels.noise import stack_noise_model
+    from kernels.render import sensor_noise
+
+    rng = np.random.default_rng(3)
+    scene = np.full((160, 160), 0.05, np.float32)
+    scene[:, 80:] = 0.9
+    frames = np.stack([sensor_noise(scene, rng, full_well, 0.004) for _ in range(21)])
+    params = fo.FocusParams()
+    peak = fo.depth_from_focus(frames, np.arange(21.0), params, stack_noise_model(frames))
+    assert np.count_nonzero(peak.confidence >= params.min_confidence) == 0
+
+
+def test_noise_model_recovers_read_and_shot_noise():
+    """σ² = read² + I/full_well, fitted on a flat two-level scene and on a ramp."""
+    from kernels.noise import stack_noise_model
+    from kernels.render import sensor_noise
+
+    rng = np.random.default_rng(0)
+    ramp = np.tile(np.linspace(0.02, 0.98, 200, dtype=np.float32), (200, 1))
+    for full_well, read in ((30000.0, 0.004), (1000.0, 0.004), (0.0, 0.01)):
+        frames = np.stack([sensor_noise(ramp, rng, full_well, read) for _ in range(3)])
+        model = stack_noise_model(frames)
+        for i in (0.1, 0.5, 0.9):
+            true = np.sqrt(read**2 + (i / full_well if full_well else 0.0))
+            # 16 groups of 2 500 pixels: each median is good to about 2 %
+            assert float(model.sigma(i)) == pytest.approx(true, rel=0.08)
+
+
 def test_params_are_validated():
     with pytest.raises(ValueError, match="measure"):
         fo.FocusParams(measure="laplace")
     with pytest.raises(ValueError, match="fit_points"):
         fo.FocusParams(fit_points=4)
+    with pytest.raises(ValueError, match="peak_separation"):
+        fo.FocusParams(peak_separation=0)
+    with pytest.raises(ValueError, match="max_spread"):
+        fo.FocusParams(max_spread=0.0)
 
 
 # --- through the pipeline ------------------------------------------------------------------

@@ -327,6 +327,7 @@ class DffConfig:
     noise_weight: float = FocusParams.noise_weight
     peak_separation: int = FocusParams.peak_separation
     max_spread: float = FocusParams.max_spread
+    scales: int = FocusParams.scales
     min_confidence: float = FocusParams.min_confidence
 
     def __post_init__(self) -> None:

@@ -21,7 +21,7 @@ import numpy as np
 
 from kernels.backends import BackendSpec
 from kernels.focus import FocusParams, depth_from_focus, halo
-from kernels.noise import stack_noise_sigma
+from kernels.noise import NoiseModel, stack_noise_model
 from kernels.optics import ThinLens
 from pipeline.config import PipelineConfig
 from pipeline.methods.base import MethodPlan, StackContext
@@ -36,13 +36,12 @@ class DffTile:
     positions: tuple[float, ...]
     params: FocusParams
     lens: ThinLens | None
-    noise_sigma: float
+    noise: NoiseModel
     scale: float
 
     def __call__(self, block: np.ndarray, inner: tuple[slice, slice]) -> dict[str, np.ndarray]:
         frames = block.astype(np.float32) * np.float32(self.scale)
-        peak = depth_from_focus(frames, np.asarray(self.positions), self.params,
-                                self.noise_sigma)
+        peak = depth_from_focus(frames, np.asarray(self.positions), self.params, self.noise)
         position, conf, index = (a[inner] for a in (peak.position, peak.confidence, peak.index))
         depth = position if self.lens is None else self.lens.in_focus_depth(position)
         valid = (conf >= self.params.min_confidence) & np.isfinite(depth)
@@ -61,10 +60,10 @@ class DffMethod:
         params = config.dff.params()
         # image-distance sweeps: the in-focus v becomes D by the thin lens; stage sweeps: z*
         lens = manifest.lens if isinstance(manifest, ImageDistanceManifest) else None
-        noise = stack_noise_sigma(context.central_crop())
+        noise = stack_noise_model(context.central_crop())
         compute = DffTile(tuple(float(p) for p in manifest.focus_positions()), params, lens,
                           noise, context.scale)
         outputs = [OutputSpec("depth", (h, w)), OutputSpec("confidence", (h, w), fill_value=0.0),
                    OutputSpec("focus_index", (h, w))]
-        parameters = {"dff": asdict(params), "noise_sigma": noise}
+        parameters = {"dff": asdict(params), "noise": asdict(noise)}
         return MethodPlan(halo(params), outputs, compute, parameters, context.depth_unit)
