@@ -169,7 +169,10 @@ def test_noise_model_recovers_read_and_shot_noise():
         for i in (0.1, 0.5, 0.9):
             true = np.sqrt(read**2 + (i / full_well if full_well else 0.0))
             # 16 groups of 2 500 pixels: each median is good to about 2 %
-            assert float(model.sigma(i)) == pytest.approx(true, rel=0.08)
+            fitted = np.sqrt(model.read_variance + model.gain * i)
+            assert fitted == pytest.approx(true, rel=0.08)
+        if not full_well:  # read noise alone: the overall level is the noise everywhere
+            assert model.min_sigma == pytest.approx(read, rel=0.05)
 
 
 def test_params_are_validated():
