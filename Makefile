@@ -62,12 +62,15 @@ big-scan: setup
 big-run: big-scan
 	$(PY) -m benchmarks.run_large_scan $(BIG)/dump $(BIG) -- $(BIG_DEPTH_ARGS)
 
-# Accuracy against ground truth on rendered stacks; writes benchmarks/ACCURACY.md (geometric)
-# and benchmarks/ACCURACY_MRF.md.
+# Accuracy against ground truth on rendered stacks; writes benchmarks/ACCURACY.md (geometric),
+# benchmarks/ACCURACY_MRF.md, benchmarks/ACCURACY_DFF.md, their results/accuracy_*.json, and the
+# sparsification curves of every method that ran in benchmarks/sparsification.png.
 ACCURACY_ARGS ?= --table2
 accuracy: setup
 	$(PY) -m benchmarks.accuracy $(ACCURACY_ARGS)
 	$(PY) -m benchmarks.accuracy --method mrf --out benchmarks/ACCURACY_MRF.md
+	$(PY) -m benchmarks.accuracy --method dff --out benchmarks/ACCURACY_DFF.md
+	$(PY) -m benchmarks.sparsification benchmarks/results/accuracy_*.json
 
 # Chunked vs in-memory throughput, workers, tile size; writes benchmarks/SCALING.md.
 bench-scaling: setup

@@ -4,6 +4,7 @@
     .venv/bin/python benchmarks/real_stacks.py aif
     .venv/bin/python benchmarks/real_stacks.py speed
     .venv/bin/python benchmarks/real_stacks.py report   # the tables into README.md
+    .venv/bin/python benchmarks/real_stacks.py plot     # sparsification_uncalibrated.png
 
 Each writes ``benchmarks/results/<name>.json`` and prints a Markdown table (copied into
 ``benchmarks/REAL.md``). Rendered stacks are cached under ``datasets/generated/real-stacks/``.
@@ -30,9 +31,17 @@ from pipeline.store.layout import open_store
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 
-# 41-frame stage sweeps with no blur slope in the manifest (uncalibrated), 640 × 480
-UNCALIBRATED = [("gradient", "gravel"), ("dome", "gravel"), ("waves", "gravel"),
-                ("staircase", "gravel"), ("gradient", "grass"), ("waves", "grass")]
+# 41-frame stage sweeps with no blur slope in the manifest (uncalibrated), 640 × 480: the six
+# of the first benchmark, then low-contrast textures (fluorescence-like puncta, Poisson-limited
+# with a 1 000 e⁻ full well; retina-like vessels) and texture edges on depth edges (steps)
+POISSON = {"full_well": 1000.0, "read_noise": 0.001}
+UNCALIBRATED = [("gradient", "gravel", {}), ("dome", "gravel", {}), ("waves", "gravel", {}),
+                ("staircase", "gravel", {}), ("gradient", "grass", {}), ("waves", "grass", {}),
+                ("dome", "fluorescence", POISSON), ("waves", "fluorescence", POISSON),
+                ("dome", "vessels", {}), ("waves", "vessels", {}), ("staircase", "steps", {})]
+FIRST_SIX = 6
+# the depth-from-focus defaults before the uniqueness and spread tests (for comparison)
+DFF_BEFORE = {"window_sigma": 0.8, "peak_separation": 1000, "max_spread": 1e9}
 
 
 def stored(dump: Path) -> Path:
@@ -57,18 +66,19 @@ def _load_rows(name: str) -> dict[str, dict[str, Any]]:
 def run_uncalibrated(args: argparse.Namespace) -> dict[str, Any]:
     """RMS in frame steps on 41-frame uncalibrated stage sweeps. Rows are cached in the
     results file by scene and method, so a run can add the slow geometric columns later."""
+    from benchmarks.sparsification import curve_of_store
     from kernels.focus import laplacian_argmax
 
     methods = args.methods.split(",")
     cached = {} if args.force else _load_rows("uncalibrated")
     rows = []
-    for scene, texture in UNCALIBRATED:
+    for scene, texture, extra in UNCALIBRATED:
         key = f"{scene}/{texture}"
         row: dict[str, Any] = dict(cached.get(key, {"scene": scene, "texture": texture}))
         todo = [m for m in methods if m not in row]
         if todo:
             spec = SimulationSpec(scene=scene, texture=texture, width=640, height=480,
-                                  frames=41, sweep="stage", blur_slope=0.5, seed=1)
+                                  frames=41, sweep="stage", blur_slope=0.5, seed=1, **extra)
             dump = rendered_dump(spec)
             truth = np.load(dump / "ground_truth_depth.npy")
             store = stored(dump)
@@ -76,36 +86,42 @@ def run_uncalibrated(args: argparse.Namespace) -> dict[str, Any]:
             t = time.perf_counter()
             if method == "argmax_laplacian":
                 from kernels.focus import FocusParams, depth_from_focus
-                from kernels.noise import stack_noise_sigma
+                from kernels.noise import stack_noise_model
 
                 frames = np.asarray(open_store(store)["frames"][...], np.float32) / 65535
                 argmax = laplacian_argmax(frames).astype(float)
                 params = FocusParams()
                 peak = depth_from_focus(frames, np.arange(len(frames), dtype=float), params,
-                                        stack_noise_sigma(frames))
+                                        stack_noise_model(frames))
                 dff_valid = peak.confidence >= params.min_confidence
                 row[method] = {**rms_of(argmax, truth),
                                "rms_where_dff_valid": rms_of(
                                    np.where(dff_valid, argmax, np.nan), truth)["rms"]}
                 continue
-            k = {"dff": None, "geometric_k3": 3, "geometric_default_k": None}[method]
-            config = load_pipeline_config(overrides={"depth": {
-                "method": "dff" if method == "dff" else "geometric", "k": k,
-                "backend": "auto"}})
+            k = {"dff": None, "dff_before": None, "geometric_k3": 3,
+                 "geometric_default_k": None}[method]
+            config = load_pipeline_config(overrides={
+                "depth": {"method": "geometric" if method.startswith("geometric") else "dff",
+                          "k": k, "backend": "auto"},
+                **({"dff": DFF_BEFORE} if method == "dff_before" else {})})
             run_depth(store, config, quiet=True)
             g = open_store(store)
             row[method] = {**rms_of(g["depth"][...], truth),
-                           "seconds": time.perf_counter() - t}
-            if method != "dff":
+                           "seconds": time.perf_counter() - t,
+                           "sparsification": curve_of_store(store, truth)}
+            if method.startswith("geometric"):
                 params = g["depth"].attrs["dfd"]["parameters"]
                 row[method].update(blur_slope=params["blur_slope"]["blur_slope"], k=params["k"])
         rows.append(row)
-        print(json.dumps(row), flush=True)
+        print(json.dumps({k: ({m: v for m, v in r.items() if m != "sparsification"}
+                              if isinstance(r, dict) else r) for k, r in row.items()}),
+              flush=True)
     result = {"benchmark": "uncalibrated", "machine": machine_info(), "true_blur_slope": 0.5,
               "frames": 41, "size": [640, 480], "rows": rows}
     lines = ["| scene / texture | argmax-Laplacian: all / where DFF is valid | "
-             "DFF (ours, default) | geometric, K = 3, c self-calibrated |",
-             "| --- | --- | --- | --- |"]
+             "DFF, earlier defaults | DFF (ours, default) | "
+             "geometric, K = 3, c self-calibrated |",
+             "| --- | --- | --- | --- | --- |"]
 
     def cell(r: dict[str, Any], m: str, extra: str = "") -> str:
         if m not in r:
@@ -118,14 +134,48 @@ def run_uncalibrated(args: argparse.Namespace) -> dict[str, Any]:
             part += f", c = {v[extra]:.3f}"
         return part
 
-    for r in rows:
+    for i, r in enumerate(rows):
         am = r.get("argmax_laplacian", {})
         am_cell = (f"{am['rms']:.3f} / {am['rms_where_dff_valid']:.3f}"
                    if "rms_where_dff_valid" in am else cell(r, "argmax_laplacian"))
         lines.append(f"| {r['scene']} / {r['texture']} | {am_cell} | "
-                     f"{cell(r, 'dff')} | {cell(r, 'geometric_k3', 'blur_slope')} |")
+                     f"{cell(r, 'dff_before')} | {cell(r, 'dff')} | "
+                     f"{cell(r, 'geometric_k3', 'blur_slope')} |")
+        if i + 1 in (FIRST_SIX, len(rows)):
+            part = rows[:FIRST_SIX] if i + 1 == FIRST_SIX else rows[FIRST_SIX:]
+            label = "mean of the six above" if i + 1 == FIRST_SIX else "mean of the five above"
+            means = []
+            for m in ("dff_before", "dff", "geometric_k3"):
+                done = [r[m] for r in part if m in r and np.isfinite(r[m]["rms"])]
+                means.append(f"**{np.mean([v['rms'] for v in done]):.3f}** "
+                             f"({100 * np.mean([v['valid_fraction'] for v in done]):.0f} % "
+                             "valid)" if len(done) == len(part) else "")
+            lines.append(f"| {label} | | {means[0]} | {means[1]} | {means[2]} |")
     result["markdown"] = "\n".join(lines)
     return result
+
+
+def plot_uncalibrated(args: argparse.Namespace) -> dict[str, Any]:
+    """Sparsification curves of DFF (now and before) and the geometric method on the
+    uncalibrated sweeps, one panel per group: the first six scenes, the low-contrast ones,
+    steps; writes benchmarks/sparsification_uncalibrated.png."""
+    from benchmarks.sparsification import mean_curve, plot_curves
+
+    rows = json.loads((RESULTS / "uncalibrated.json").read_text())["rows"]
+    groups = {"gravel, grass (first six)": rows[:FIRST_SIX],
+              "fluorescence, vessels": [r for r in rows[FIRST_SIX:] if r["texture"] != "steps"],
+              "steps (texture edges = depth edges)": [r for r in rows if r["texture"] == "steps"]}
+    labels = {"dff_before": "DFF, earlier defaults", "dff": "DFF (default)",
+              "geometric_k3": "geometric, K = 3"}
+    panels = {name: {label: mean_curve([r[m]["sparsification"] for r in part])
+                     for m, label in labels.items()
+                     if all(m in r and "sparsification" in r[m] for r in part)}
+              for name, part in groups.items() if part}
+    out = plot_curves(panels, ROOT / "benchmarks" / "sparsification_uncalibrated.png",
+                      "RMS (frame steps)",
+                      "Sparsification: 41-frame uncalibrated stage sweeps "
+                      "(benchmarks/real_stacks.py)")
+    return {"benchmark": "plot", "markdown": f"wrote {out}"}
 
 
 AIF_STACKS = [
@@ -381,8 +431,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     sub = parser.add_subparsers(dest="name", required=True)
     unc = sub.add_parser("uncalibrated", help="RMS in frame steps on uncalibrated sweeps")
-    unc.add_argument("--methods", default="argmax_laplacian,dff,geometric_k3",
-                     help="comma-separated: argmax_laplacian, dff, geometric_k3, "
+    unc.add_argument("--methods", default="argmax_laplacian,dff_before,dff,geometric_k3",
+                     help="comma-separated: argmax_laplacian, dff_before, dff, geometric_k3, "
                           "geometric_default_k")
     unc.add_argument("--force", action="store_true", help="ignore cached rows")
     sub.add_parser("aif", help="all-in-focus PSNR/SSIM against the sharp texture")
@@ -390,11 +440,13 @@ def main() -> None:
     speed.add_argument("--repeats", type=int, default=3)
     sub.add_parser("registration", help="transform residuals on rendered moving stacks")
     sub.add_parser("report", help="copy the latest tables into README.md")
+    sub.add_parser("plot", help="sparsification curves of the uncalibrated sweeps")
     args = parser.parse_args()
     result = {"uncalibrated": run_uncalibrated, "aif": run_aif, "speed": run_speed,
-              "registration": run_registration, "report": run_report}[args.name](args)
+              "registration": run_registration, "report": run_report,
+              "plot": plot_uncalibrated}[args.name](args)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    if args.name != "report":
+    if args.name not in ("report", "plot"):
         (RESULTS / f"{args.name}.json").write_text(json.dumps(result, indent=2))
     print(result["markdown"])
 
