@@ -10,8 +10,8 @@ given method and backend and writes ``--out`` (benchmarks/ACCURACY.md by default
 - per scene: RMS (Eq. 39) in µm and as % of the true depth range, MAE, valid fraction, the
   RMS inside a band around depth steps (staircase) and time;
 - how many *untextured* pixels got a depth: pixels where the sharp texture varies by less
-  than the noise over a 7 × 7 window, so no method can judge focus there from their own
-  data;
+  than the noise over a 9 × 9 window (the geometric method's window, and about the depth
+  from focus window's reach), so no method can judge focus there from their own data;
 - the paper's Table 2: RMS and time for K = 1 … N−1 on the gradient scene (``--table2``);
 
 and ``benchmarks/results/accuracy_<method>.json``: the rows and the sparsification curves
@@ -32,7 +32,7 @@ import numpy as np
 from scipy import ndimage
 
 from benchmarks.common import ground_truth, machine_info, machine_line, rendered_store
-from benchmarks.sparsification import FRACTIONS, mean_curve, sparsification
+from benchmarks.sparsification import FRACTIONS, arrays_of_store, pooled, sparsification
 from kernels import BackendSpec, get_backend
 from pipeline.config import PipelineConfig, load_config, with_overrides
 from pipeline.simulate.focus_stack import SimulationSpec
@@ -68,7 +68,7 @@ def scene_store(scene: str, texture: str, extra: dict | None = None,
 SHOWN = (0.25, 0.5, 0.75, 0.9, 1.0)
 
 
-def untextured(dump: Path, spec: SimulationSpec, radius: int = 3) -> np.ndarray:
+def untextured(dump: Path, spec: SimulationSpec, radius: int = 4) -> np.ndarray:
     """Pixels whose sharp texture varies less than the sensor noise over a ``(2r+1)²``
     window: focus cannot be judged there from their own data."""
     sharp = ground_truth(dump, "aif")
@@ -91,7 +91,8 @@ def step_band(truth: np.ndarray, width: int = 6) -> np.ndarray:
 def evaluate(store: Path, truth: np.ndarray, config: PipelineConfig,
              blank: np.ndarray | None = None) -> dict:
     """Metrics of ``dfd depth`` on ``store``; with ``blank`` (untextured pixels), how many
-    of them got a depth, and the sparsification curve in % of the depth range."""
+    of them got a depth, and the sparsification curve in % of the depth range (and under
+    ``"arrays"`` the depth, confidence and truth it came from, for pooling)."""
     start = time.perf_counter()
     run_depth(store, config, quiet=True)
     seconds = time.perf_counter() - start
@@ -107,9 +108,8 @@ def evaluate(store: Path, truth: np.ndarray, config: PipelineConfig,
         m["untextured_fraction"] = float(blank.mean())
         m["valid_where_untextured"] = (float(np.isfinite(depth[blank]).mean())
                                        if blank.any() else 0.0)
-        span = m["truth_range"]
-        m["sparsification"] = sparsification(100 * depth / span, group["confidence"][...],
-                                             100 * truth / span)
+        m["arrays"] = arrays_of_store(store, truth, 100 / m["truth_range"])
+        m["sparsification"] = sparsification(*m["arrays"])
     m["seconds"] = seconds
     return m
 
@@ -131,7 +131,8 @@ def main() -> None:
         m = evaluate(store, truth, config, untextured(dump, scene_spec(scene, texture, extra)))
         rows.append((scene, texture, m))
         print(json.dumps({"scene": scene, "texture": texture,
-                          **{k: v for k, v in m.items() if k != "sparsification"}}), flush=True)
+                          **{k: v for k, v in m.items() if k not in ("sparsification", "arrays")}}),
+              flush=True)
 
     lines = [
         f"# Accuracy: `--method {args.method}` ({args.backend} backend)", "",
@@ -140,7 +141,7 @@ def main() -> None:
         "(30 000 e⁻ full well) + read noise 0.4 % of full scale; the scene spans 90 % of the "
         "working range (0.342 mm). The fluorescence stacks are Poisson-limited: 1 000 e⁻ full "
         "well, read noise 0.1 %. RMS is Eq. 39 over the pixels with an estimate. *Untextured*: "
-        "the share of pixels whose sharp texture varies by less than the noise over 7 × 7 "
+        "the share of pixels whose sharp texture varies by less than the noise over 9 × 9 "
         "pixels, and the share of those that got a depth anyway.", "",
         "| scene | texture | RMS (µm) | RMS (% of range) | MAE (µm) | valid | "
         "RMS at steps (% of range) | untextured / of them valid | time (s) |",
@@ -152,10 +153,11 @@ def main() -> None:
                      f"{100 * m['rms_of_range']:.2f} | {1000 * m['mae']:.2f} | "
                      f"{m['valid_fraction']:.3f} | {edge} | {m['untextured_fraction']:.3f} / "
                      f"{m['valid_where_untextured']:.3f} | {m['seconds']:.1f} |")
-    groups = {name: mean_curve([m["sparsification"] for _, t, m in rows if t in textures])
+    groups = {name: pooled([m.pop("arrays") for _, t, m in rows if t in textures])
               for name, textures in GROUPS.items()}
-    lines += ["", "## Sparsification (mean RMS in % of the range of the most confident "
-              "fraction of the pixels; – where the method keeps fewer)", "",
+    lines += ["", "## Sparsification", "",
+              "RMS in % of the depth range of the most confident fraction of the pixels, the "
+              "scenes of each group pooled; – where the method gives fewer pixels a depth.", "",
               "| scenes | " + " | ".join(f"{f:.0%}" for f in SHOWN) + " |",
               "| --- |" + " ---: |" * len(SHOWN)]
     for name, curve in groups.items():

@@ -40,6 +40,10 @@ UNCALIBRATED = [("gradient", "gravel", {}), ("dome", "gravel", {}), ("waves", "g
                 ("dome", "fluorescence", POISSON), ("waves", "fluorescence", POISSON),
                 ("dome", "vessels", {}), ("waves", "vessels", {}), ("staircase", "steps", {})]
 FIRST_SIX = 6
+SPARSIFICATION_GROUPS = {
+    "gravel, grass (the first six)": lambda k: k.split("/")[1] in ("gravel", "grass"),
+    "fluorescence, vessels": lambda k: k.split("/")[1] in ("fluorescence", "vessels"),
+    "steps (texture edges = depth edges)": lambda k: k.endswith("/steps")}
 # the depth-from-focus defaults before the uniqueness and spread tests (for comparison)
 DFF_BEFORE = {"window_sigma": 0.8, "peak_separation": 1000, "max_spread": 1e9}
 
@@ -66,12 +70,13 @@ def _load_rows(name: str) -> dict[str, dict[str, Any]]:
 def run_uncalibrated(args: argparse.Namespace) -> dict[str, Any]:
     """RMS in frame steps on 41-frame uncalibrated stage sweeps. Rows are cached in the
     results file by scene and method, so a run can add the slow geometric columns later."""
-    from benchmarks.sparsification import curve_of_store
+    from benchmarks.sparsification import arrays_of_store, pooled
     from kernels.focus import laplacian_argmax
 
     methods = args.methods.split(",")
     cached = {} if args.force else _load_rows("uncalibrated")
     rows = []
+    arrays: dict[tuple[str, str], Any] = {}  # (row, method) -> depth, confidence, truth
     for scene, texture, extra in UNCALIBRATED:
         key = f"{scene}/{texture}"
         row: dict[str, Any] = dict(cached.get(key, {"scene": scene, "texture": texture}))
@@ -107,17 +112,22 @@ def run_uncalibrated(args: argparse.Namespace) -> dict[str, Any]:
             run_depth(store, config, quiet=True)
             g = open_store(store)
             row[method] = {**rms_of(g["depth"][...], truth),
-                           "seconds": time.perf_counter() - t,
-                           "sparsification": curve_of_store(store, truth)}
+                           "seconds": time.perf_counter() - t}
+            arrays[key, method] = arrays_of_store(store, truth)
             if method.startswith("geometric"):
                 params = g["depth"].attrs["dfd"]["parameters"]
                 row[method].update(blur_slope=params["blur_slope"]["blur_slope"], k=params["k"])
         rows.append(row)
-        print(json.dumps({k: ({m: v for m, v in r.items() if m != "sparsification"}
-                              if isinstance(r, dict) else r) for k, r in row.items()}),
-              flush=True)
+        print(json.dumps(row), flush=True)
+    keys = [f"{scene}/{texture}" for scene, texture, _ in UNCALIBRATED]
+    curves: dict[str, dict[str, Any]] = {}
+    for name, part in SPARSIFICATION_GROUPS.items():
+        for m in ("dff_before", "dff", "geometric_k3"):
+            if all((k, m) in arrays for k in keys if part(k)):
+                curves.setdefault(name, {})[m] = pooled(
+                    [arrays[k, m] for k in keys if part(k)])
     result = {"benchmark": "uncalibrated", "machine": machine_info(), "true_blur_slope": 0.5,
-              "frames": 41, "size": [640, 480], "rows": rows}
+              "frames": 41, "size": [640, 480], "rows": rows, "sparsification": curves}
     lines = ["| scene / texture | argmax-Laplacian: all / where DFF is valid | "
              "DFF, earlier defaults | DFF (ours, default) | "
              "geometric, K = 3, c self-calibrated |",
@@ -157,20 +167,14 @@ def run_uncalibrated(args: argparse.Namespace) -> dict[str, Any]:
 
 def plot_uncalibrated(args: argparse.Namespace) -> dict[str, Any]:
     """Sparsification curves of DFF (now and before) and the geometric method on the
-    uncalibrated sweeps, one panel per group: the first six scenes, the low-contrast ones,
-    steps; writes benchmarks/sparsification_uncalibrated.png."""
-    from benchmarks.sparsification import mean_curve, plot_curves
+    uncalibrated sweeps (pooled per group of scenes, from the last ``uncalibrated`` run);
+    writes benchmarks/sparsification_uncalibrated.png."""
+    from benchmarks.sparsification import plot_curves
 
-    rows = json.loads((RESULTS / "uncalibrated.json").read_text())["rows"]
-    groups = {"gravel, grass (first six)": rows[:FIRST_SIX],
-              "fluorescence, vessels": [r for r in rows[FIRST_SIX:] if r["texture"] != "steps"],
-              "steps (texture edges = depth edges)": [r for r in rows if r["texture"] == "steps"]}
+    curves = json.loads((RESULTS / "uncalibrated.json").read_text())["sparsification"]
     labels = {"dff_before": "DFF, earlier defaults", "dff": "DFF (default)",
               "geometric_k3": "geometric, K = 3"}
-    panels = {name: {label: mean_curve([r[m]["sparsification"] for r in part])
-                     for m, label in labels.items()
-                     if all(m in r and "sparsification" in r[m] for r in part)}
-              for name, part in groups.items() if part}
+    panels = {name: {labels[m]: c for m, c in group.items()} for name, group in curves.items()}
     out = plot_curves(panels, ROOT / "benchmarks" / "sparsification_uncalibrated.png",
                       "RMS (frame steps)",
                       "Sparsification: 41-frame uncalibrated stage sweeps "

@@ -8,7 +8,9 @@ is flat. A curve ends at the method's valid fraction: beyond it the method gives
 with the same estimates.
 
 Any method's ``depth`` and ``confidence`` arrays serve: :func:`sparsification` takes arrays,
-:func:`curve_of_store` a store after ``dfd depth``, and :func:`plot_curves` draws several.
+:func:`pooled` the pixels of several scenes as one set (a group's curve, which reaches the
+group's valid fraction), :func:`arrays_of_store` reads a store after ``dfd depth``, and
+:func:`plot_curves` draws several curves.
 
     python -m benchmarks.sparsification --out benchmarks/sparsification.png \\
         benchmarks/results/accuracy_geometric.json benchmarks/results/accuracy_dff.json
@@ -59,25 +61,24 @@ def sparsification(depth: NDArray, confidence: NDArray, truth: NDArray,
             "valid_fraction": err2.size / max(n_truth, 1)}
 
 
-def curve_of_store(store: str | Path, truth: NDArray,
-                   fractions: NDArray = FRACTIONS) -> dict[str, Any]:
-    """:func:`sparsification` of a store's ``depth`` and ``confidence`` (after ``dfd depth``)."""
+Scene = tuple[NDArray, NDArray, NDArray]
+
+
+def arrays_of_store(store: str | Path, truth: NDArray, scale: float = 1.0) -> Scene:
+    """``(depth, confidence, truth)`` of a store after ``dfd depth``, depth and truth times
+    ``scale`` (e.g. ``100 / range`` for % of the depth range), as float32."""
     from pipeline.store.layout import open_store
 
     group = open_store(store)
-    return sparsification(group["depth"][...], group["confidence"][...], truth, fractions)
+    return (np.asarray(group["depth"][...], np.float32) * np.float32(scale),
+            np.asarray(group["confidence"][...], np.float32),
+            np.asarray(truth, np.float32) * np.float32(scale))
 
 
-def mean_curve(curves: list[dict[str, Any]]) -> dict[str, Any]:
-    """The mean of several curves (on the same fractions) at each fraction all of them
-    reach; the valid fraction is the mean too."""
-    out: dict[str, Any] = {"fractions": curves[0]["fractions"],
-                           "valid_fraction": float(np.mean([c["valid_fraction"]
-                                                            for c in curves]))}
-    for key in ("rms", "oracle"):
-        out[key] = [None if any(v is None for v in values) else float(np.mean(values))
-                    for values in zip(*(c[key] for c in curves), strict=True)]
-    return out
+def pooled(scenes: list[Scene], fractions: NDArray = FRACTIONS) -> dict[str, Any]:
+    """:func:`sparsification` of the pixels of several scenes taken as one set."""
+    depth, conf, truth = (np.concatenate([np.ravel(s[i]) for s in scenes]) for i in range(3))
+    return sparsification(depth, conf, truth, fractions)
 
 
 def plot_curves(panels: dict[str, dict[str, dict[str, Any]]], out: str | Path,
