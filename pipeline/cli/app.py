@@ -22,6 +22,7 @@ from pipeline.cli.evaluate import evaluate
 from pipeline.cli.export import export
 from pipeline.cli.ingest import ingest
 from pipeline.cli.mesh import mesh
+from pipeline.cli.propagate import propagate
 from pipeline.cli.register import register
 from pipeline.cli.simulate import simulate
 from pipeline.errors import InputError
@@ -34,7 +35,7 @@ def cli() -> None:
 
 
 for command in (ingest, depth, export, simulate, evaluate, demo, mesh, register, aif, backends,
-                bench):
+                bench, propagate):
     cli.add_command(command)
 
 

@@ -22,6 +22,7 @@ from kernels.defocus_map.reference import DefocusMapParams
 from kernels.focus import FocusParams
 from kernels.geometric.reference import GeometricParams
 from kernels.mrf.reference import MRFParams
+from kernels.propagation import PropagationParams
 from kernels.registration import RegistrationParams
 from kernels.scale_space import BlurBank
 
@@ -332,6 +333,15 @@ class DefocusMapConfig(DefocusMapParams):
 
 
 @dataclass(frozen=True)
+class PropagationConfig(PropagationParams):
+    """``[propagation]``: ``dfd propagate``, edge-aware filling of pixels without depth
+    (:mod:`kernels.propagation`)."""
+
+    def params(self) -> PropagationParams:
+        return kernel_part(PropagationParams, self)
+
+
+@dataclass(frozen=True)
 class PipelineConfig:
     """Every section of the pipeline configuration (``configs/pipeline/default.toml``)."""
 
@@ -346,3 +356,4 @@ class PipelineConfig:
     dff: DffConfig = field(default_factory=DffConfig)
     aif: AifConfig = field(default_factory=AifConfig)
     defocus_map: DefocusMapConfig = field(default_factory=DefocusMapConfig)
+    propagation: PropagationConfig = field(default_factory=PropagationConfig)
