@@ -22,6 +22,7 @@ import numpy as np
 
 from benchmarks.common import machine_info, rendered_dump
 from pipeline.config import load_pipeline_config
+from pipeline.errors import InputError
 from pipeline.simulate.focus_stack import SimulationSpec
 from pipeline.stages.depth import run_depth
 from pipeline.stages.evaluate import depth_metrics
@@ -109,7 +110,12 @@ def run_uncalibrated(args: argparse.Namespace) -> dict[str, Any]:
                 "depth": {"method": "geometric" if method.startswith("geometric") else "dff",
                           "k": k, "backend": "auto"},
                 **({"dff": DFF_BEFORE} if method == "dff_before" else {})})
-            run_depth(store, config, quiet=True)
+            try:
+                run_depth(store, config, quiet=True)
+            except InputError as e:  # self-calibration needs texture it may not find
+                row[method] = {"rms": float("nan"), "valid_fraction": 0.0,
+                               "error": f"{e.where}: {e.message}"}
+                continue
             g = open_store(store)
             row[method] = {**rms_of(g["depth"][...], truth),
                            "seconds": time.perf_counter() - t}
@@ -137,6 +143,8 @@ def run_uncalibrated(args: argparse.Namespace) -> dict[str, Any]:
         if m not in r:
             return "not run"
         v = r[m]
+        if "error" in v:
+            return "self-calibration failed" if "self-calibration" in v["error"] else "failed"
         part = f"{v['rms']:.3f}"
         if v.get("valid_fraction", 1.0) < 0.995:
             part += f" ({100 * v['valid_fraction']:.0f} % valid)"

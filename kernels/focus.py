@@ -15,9 +15,13 @@ that *focus curve* peaks:
 - **Sub-frame peak**: a parabola (``fit="parabolic"``) or a Gaussian (``fit="gaussian"``, a
   parabola in ``ln F``) fitted by least squares through the argmax frame and its neighbours
   (3 or 5 points), in the sweep's own coordinate (stage ``z`` or image distance ``v``), so
-  unevenly spaced frames are handled. A Gaussian suits energy-like measures: for Gaussian
-  defocus ``σ = c|z − z*|`` a band of spatial frequencies ``f`` loses energy as
-  ``exp(−4π²f²c²(z − z*)²)``, a Gaussian in ``z``.
+  unevenly spaced frames are handled. With 5 points, a curve narrow for the frame spacing
+  (its two outer points below ``narrow_ratio`` of the peak) is fitted through 3: the tails of
+  a real focus curve fall more slowly than a Gaussian's, and two points out there flatten
+  the fit and pull the vertex to the nearest frame (on the 13-frame stacks of
+  ``make accuracy``, 5 points give 6-13 µm, 3 points 1.4-1.8 µm). A Gaussian suits
+  energy-like measures: for Gaussian defocus ``σ = c|z − z*|`` a band of spatial
+  frequencies ``f`` loses energy as ``exp(−4π²f²c²(z − z*)²)``, a Gaussian in ``z``.
 
 - **Robust aggregation**: the per-pixel peak positions are median-filtered (``median_passes``
   passes of a 5 × 5 median). A small window keeps the focus curve of a sloped surface narrow,
@@ -75,6 +79,7 @@ class FocusParams:
     window_sigma: float = 1.2
     fit: str = "gaussian"
     fit_points: int = 5
+    narrow_ratio: float = 0.4
     median_passes: int = 2
     noise_weight: float = 1.0
     peak_separation: int = 3
@@ -94,6 +99,8 @@ class FocusParams:
             raise ValueError(f"median_passes must be >= 0, got {self.median_passes}")
         if self.fit_points not in (3, 5):
             raise ValueError(f"fit_points must be 3 or 5, got {self.fit_points}")
+        if not (0 <= self.narrow_ratio <= 1):
+            raise ValueError(f"narrow_ratio must be in [0, 1], got {self.narrow_ratio}")
         if self.peak_separation < 1:
             raise ValueError(f"peak_separation must be >= 1 frame, got {self.peak_separation}")
         if not self.max_spread > 0:
@@ -297,20 +304,14 @@ def focus_peak(
     floor = noise_response(params.measure, params.window_sigma, noise_sigma)
 
     if n >= 3:
-        half = params.fit_points // 2 if n >= params.fit_points else 1
-        start = np.clip(k0 - half, 0, n - (2 * half + 1))
-        idx = start[None] + np.arange(2 * half + 1).reshape(-1, *([1] * k0.ndim))
-        y = np.take_along_axis(vol, idx, 0)
-        if params.fit == "gaussian":
-            y = np.log(np.maximum(y, 1e-12 * np.maximum(f0, 1e-30)))
-        x0 = x[k0]
-        xs = x[idx] - x0[None]
-        scale = np.max(np.abs(xs), axis=0)
-        vertex = _vertex_lsq(xs / scale, y) * scale + x0
+        vertex, outer = _fit_vertex(vol, x, k0, f0, 1, params.fit)
+        if params.fit_points == 5 and n >= 5:
+            wide, outer = _fit_vertex(vol, x, k0, f0, 2, params.fit)
+            vertex = np.where(outer >= params.narrow_ratio * f0, wide, vertex)
         lo = x[np.maximum(k0 - 1, 0)]
         hi = x[np.minimum(k0 + 1, n - 1)]
         lo, hi = np.minimum(lo, hi), np.maximum(lo, hi)
-        position = np.where(np.isfinite(vertex), np.clip(vertex, lo, hi), x0)
+        position = np.where(np.isfinite(vertex), np.clip(vertex, lo, hi), x[k0])
     else:
         position = x[k0]
 
@@ -323,6 +324,24 @@ def focus_peak(
     prominence = np.where((k0 == 0) | (k0 == n - 1), 0.5 * prominence, prominence)
     conf = prominence * np.clip(np.nan_to_num(uniqueness), 0.0, 1.0)
     return FocusPeak(position, index, k0, conf)
+
+
+def _fit_vertex(vol: NDArray, x: NDArray, k0: NDArray, f0: NDArray, half: int,
+                fit: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The least-squares vertex through the ``2·half + 1`` frames around the argmax (shifted
+    inward at the ends of the sweep), and the smaller of the curve's two outermost values
+    in that window."""
+    n = vol.shape[0]
+    start = np.clip(k0 - half, 0, n - (2 * half + 1))
+    idx = start[None] + np.arange(2 * half + 1).reshape(-1, *([1] * k0.ndim))
+    y = np.take_along_axis(vol, idx, 0)
+    outer = np.minimum(y[0], y[-1])
+    if fit == "gaussian":
+        y = np.log(np.maximum(y, 1e-12 * np.maximum(f0, 1e-30)))
+    x0 = x[k0]
+    xs = x[idx] - x0[None]
+    scale = np.max(np.abs(xs), axis=0)
+    return _vertex_lsq(xs / scale, y) * scale + x0, outer
 
 
 def second_peak(volume: NDArray, argmax: NDArray, separation: int) -> NDArray[np.float64]:

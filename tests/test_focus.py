@@ -82,6 +82,18 @@ def test_peak_fit_is_exact_for_its_own_model_on_uneven_spacing(fit, points):
                                atol=1e-9)
 
 
+def test_a_narrow_heavy_tailed_curve_is_fitted_through_three_points():
+    """A focus curve narrow for the frame spacing, with tails heavier than a Gaussian's (a
+    Lorentzian of half-width 0.7 frames): 5 points flatten the log-parabola and pull the
+    vertex towards the nearest frame; the narrow-curve rule fits through 3."""
+    z = np.arange(13.0)
+    centre = np.linspace(4.0, 5.0, 11)
+    curve = (1 / (1 + ((z[:, None] - centre[None]) / 0.7) ** 2))[:, None, :]
+    always_five = fo.focus_peak(curve, z, fo.FocusParams(narrow_ratio=0.0)).position[0]
+    default = fo.focus_peak(curve, z, fo.FocusParams()).position[0]
+    assert np.abs(default - centre).max() < 0.75 * np.abs(always_five - centre).max()
+
+
 def test_peak_at_the_sweep_end_stays_inside_and_loses_confidence():
     positions = np.arange(7.0)
     curve = np.exp(-((positions - 0.0) ** 2) / 2.0)[:, None, None] * np.ones((1, 2, 2))
