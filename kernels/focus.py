@@ -28,7 +28,7 @@ that *focus curve* peaks:
   and the median removes the outliers a small window lets through; it weighs every pixel's
   estimate equally, where a larger window would let the highest-contrast pixels pull the peak.
 
-- **Confidence**, the product of three terms, each in ``[0, 1]``:
+- **Confidence**, the product of four terms, each in ``[0, 1]``:
 
   - *prominence* over the rest of the curve,
     ``p = (F_peak − F_mean − κ·F_noise) / F_peak``, where ``F_mean`` is the curve's mean over
@@ -44,6 +44,12 @@ that *focus curve* peaks:
     blur reaches it from either side of focus.
   - *agreement*: the share of the 5 × 5 neighbourhood whose own peak lies within one frame of
     the aggregated one.
+  - *locality* ``exp(−δ² / (2 (ℓ·s_w)²))``, ``ℓ = locality``: ``δ`` is the distance from the
+    pixel to the centroid of the focus energy in its window at the peak frame
+    (:func:`evidence_offset`; the largest over the 5 × 5 neighbourhood the median reads).
+    Beside a strong texture, a weakly textured pixel's window is filled by its neighbour's
+    energy, and the peak says where the neighbour is in focus; where texture edges are
+    depth edges, that is another depth.
 
   A pixel whose 5 × 5 neighbourhood of raw peaks is spread by more than ``max_spread`` frames
   (interquartile range / 1.349, the standard deviation of a normal distribution) straddles a
@@ -84,6 +90,7 @@ class FocusParams:
     noise_weight: float = 1.0
     peak_separation: int = 3
     max_spread: float = 2.0
+    locality: float = 0.8
     scales: int = 1
     min_confidence: float = 0.1
 
@@ -105,6 +112,8 @@ class FocusParams:
             raise ValueError(f"peak_separation must be >= 1 frame, got {self.peak_separation}")
         if not self.max_spread > 0:
             raise ValueError(f"max_spread must be > 0 frames, got {self.max_spread}")
+        if not self.locality >= 0:
+            raise ValueError(f"locality must be >= 0 (0: off), got {self.locality}")
         if self.scales < 1:
             raise ValueError(f"scales must be >= 1, got {self.scales}")
         if not (0 <= self.min_confidence < 1):
@@ -419,8 +428,15 @@ def depth_from_focus(
         level = replace(params, window_sigma=sigma, scales=1)
         volume = focus_volume(frames, level.measure, sigma)
         noise_sigma = noise if mean is None else noise.sigma(_window(mean, sigma))
-        peak = aggregate_peaks(focus_peak(volume, positions, level, noise_sigma), positions,
-                               level)
+        raw = focus_peak(volume, positions, level, noise_sigma)
+        peak = aggregate_peaks(raw, positions, level)
+        if params.locality > 0 and params.measure != "variance" and sigma > 0:
+            offset = evidence_offset(frames, raw.argmax, params.measure, sigma)
+            # the median reads raw peaks up to 2 px away: each pixel takes its neighbours' worst
+            offset = cv2.dilate(offset, np.ones((5, 5), np.uint8),
+                                borderType=cv2.BORDER_REPLICATE)
+            factor = np.exp(-0.5 * (offset / (params.locality * sigma)) ** 2)
+            peak = FocusPeak(peak.position, peak.index, peak.argmax, peak.confidence * factor)
         if result is None:
             result = peak
             continue
@@ -430,6 +446,29 @@ def depth_from_focus(
             (peak.position, result.position), (peak.index, result.index),
             (peak.argmax, result.argmax), (peak.confidence, result.confidence))))
     return result
+
+
+def evidence_offset(frames: NDArray, argmax: NDArray, measure: str,
+                    sigma: float) -> NDArray[np.float32]:
+    """Distance (px) from each pixel to the centroid of the focus energy in its window, in
+    the frame of its peak: ``|Σ w(q − p)·m(q)| / Σ w(q − p)·m(q)`` over the window ``w``, with
+    ``m`` the measure's pointwise quantity. Near a strong texture beside a weak one, the
+    weak side's window is filled by the strong side's energy, and its peak says where the
+    strong side is in focus: the centroid then lies off the pixel."""
+    k = window_kernel(sigma).astype(np.float32)
+    r = (len(k) - 1) // 2
+    moment = (np.arange(-r, r + 1) * k).astype(np.float32)
+    dx = np.zeros(argmax.shape, np.float32)
+    dy = np.zeros(argmax.shape, np.float32)
+    for i in range(frames.shape[0]):
+        here = argmax == i
+        if not here.any():
+            continue
+        m = focus_measure(frames[i], measure, 0.0)
+        total = np.maximum(cv2.sepFilter2D(m, cv2.CV_32F, k, k, borderType=_BORDER), 1e-30)
+        dx[here] = (cv2.sepFilter2D(m, cv2.CV_32F, moment, k, borderType=_BORDER) / total)[here]
+        dy[here] = (cv2.sepFilter2D(m, cv2.CV_32F, k, moment, borderType=_BORDER) / total)[here]
+    return np.hypot(dx, dy)
 
 
 def argmax_index(frames: NDArray, sigma: float = 0.0, measure: str = "sml") -> NDArray[np.intp]:

@@ -59,26 +59,34 @@ class NoiseModel:
 
 
 def stack_noise_model(frames: NDArray, max_side: int = 1024, bins: int = 16) -> NoiseModel:
-    """:class:`NoiseModel` of a stack ``(N, H, W)``, fitted on the frame with the least
-    texture (the smallest :func:`noise_sigma`, which is also ``min_sigma``) of a central crop.
+    """:class:`NoiseModel` of a stack ``(N, H, W)``, fitted on a central crop.
 
-    The crop's pixels are put in ``bins`` groups of equal count by their local mean (3 × 3).
+    The noise is measured on the difference of the two neighbouring frames that differ least
+    (over √2: each carries its own noise), where the scene's texture cancels but for the
+    small change of blur between them; a single frame (``N = 1``) is used as it is. The
+    pixels are put in ``bins`` groups of equal count by their local mean intensity (3 × 3).
     In each group the noise is the median absolute response to Immerkær's mask over
     ``0.6745·6`` (a normal's median absolute value is 0.6745 σ, and the mask's weights square
-    to 36); the median keeps the texture that leaks in from counting. ``σ²`` against the
-    group's mean intensity is then fitted by least squares, weighted by the inverse variance
-    of each group's estimate, with both coefficients kept ≥ 0.
+    to 36); the median keeps what texture is left from counting. ``σ²`` against the group's
+    mean intensity is then fitted by least squares, weighted by the inverse variance of each
+    group's estimate, with both coefficients kept ≥ 0. ``min_sigma`` is the least textured
+    frame's :func:`noise_sigma`.
     """
     _, h, w = frames.shape
     y0, x0 = max(0, (h - max_side) // 2), max(0, (w - max_side) // 2)
     crop = np.asarray(frames[:, y0 : y0 + max_side, x0 : x0 + max_side], dtype=np.float64)
     if min(crop.shape[1:]) < 3:
         return NoiseModel(0.0, 0.0, 0.0)
-    sigmas = [noise_sigma(f) for f in crop]
-    frame = crop[int(np.argmin(sigmas))]
-    overall = min(sigmas)
-    response = np.abs(ndimage.correlate(frame, _LAPLACIAN_DIFFERENCE, mode="nearest"))[1:-1, 1:-1]
-    mean = ndimage.uniform_filter(frame, 3, mode="nearest")[1:-1, 1:-1]
+    overall = min(noise_sigma(f) for f in crop)
+    if len(crop) > 1:
+        k = int(np.argmin([np.mean(np.abs(b - a)) for a, b in zip(crop[:-1], crop[1:])]))
+        residual = (crop[k + 1] - crop[k]) / math.sqrt(2.0)
+        level_image = 0.5 * (crop[k] + crop[k + 1])
+    else:
+        residual = level_image = crop[0]
+    response = np.abs(ndimage.correlate(residual, _LAPLACIAN_DIFFERENCE,
+                                        mode="nearest"))[1:-1, 1:-1]
+    mean = ndimage.uniform_filter(level_image, 3, mode="nearest")[1:-1, 1:-1]
     order = np.argsort(mean, axis=None)
     groups = np.array_split(order, min(bins, order.size))
     level = np.array([mean.flat[g].mean() for g in groups])

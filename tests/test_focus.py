@@ -20,15 +20,20 @@ from pipeline.store.manifest import parse_manifest
 from tests.conftest import run_cli
 
 
-def _texture(shape, seed=0, smooth=1.0):
+def _texture(shape, seed=0, smooth=1.0, weak_from=None):
+    """Smooth random texture; from column ``weak_from`` on, 8 % of its contrast."""
     rng = np.random.default_rng(seed)
-    return ndimage.gaussian_filter(rng.random(shape), smooth).astype(np.float32) * 4
+    t = ndimage.gaussian_filter(rng.random(shape), smooth).astype(np.float32) * 4
+    if weak_from is not None:
+        t[:, weak_from:] = 2.0 + 0.08 * (t[:, weak_from:] - t[:, weak_from:].mean())
+    return t
 
 
-def _stage_stack(shape=(48, 56), n=15, slope=0.5, seed=0, noise=0.002, tilt=True, zstar=None):
+def _stage_stack(shape=(48, 56), n=15, slope=0.5, seed=0, noise=0.002, tilt=True, zstar=None,
+                 weak_from=None):
     """Frames of one texture blurred by ``σ = slope·|k − z*|`` with a tilted ``z*`` plane (or
     the given ``zstar``), each pixel blurred by its own σ."""
-    sharp = _texture(shape, seed)
+    sharp = _texture(shape, seed, weak_from=weak_from)
     h, w = shape
     if zstar is None:
         zstar = (2.0 + (n - 5.0) * np.arange(w) / (w - 1))[None].repeat(h, 0) if tilt else \
@@ -149,6 +154,25 @@ def test_pixels_across_a_depth_edge_are_right_or_refused():
     assert valid[:, np.r_[0:27, 33:60]].mean() > 0.97
 
 
+def test_a_weak_texture_beside_a_strong_one_keeps_its_own_depth():
+    """Texture edge on a depth edge: the right half has 8 % of the left's contrast and is 8
+    frames deeper. Its pixels within a window of the edge see the strong side's energy and
+    peak where the strong side is in focus; the locality term refuses them, so only the
+    column beside the edge, whose 3 × 3 stencil itself reaches across, can still be wrong
+    (without it, two columns are)."""
+    zstar = np.full((48, 64), 3.0)
+    zstar[:, 32:] = 11.0
+    frames, _ = _stage_stack((48, 64), zstar=zstar, weak_from=32)
+    for locality, wrong_columns in ((fo.FocusParams().locality, {32}), (0.0, {32, 33})):
+        params = fo.FocusParams(locality=locality)
+        peak = fo.depth_from_focus(frames, np.arange(len(frames), dtype=float), params, 0.002)
+        valid = peak.confidence >= params.min_confidence
+        wrong = valid & (np.abs(peak.position - zstar) > 1.0)
+        assert set(np.unique(np.nonzero(wrong)[1]).tolist()) <= wrong_columns
+        assert valid[:, 36:].mean() > 0.8  # the weak side is still measured away from the edge
+    assert wrong.sum() > 0  # without the term, some are wrong
+
+
 @pytest.mark.parametrize("full_well", [1000.0, 100.0])
 def test_sensor_noise_alone_is_never_valid(full_well):
     """A flat scene, half dark and half bright, with Poisson-limited noise: no texture, so no
@@ -196,6 +220,10 @@ def test_params_are_validated():
         fo.FocusParams(peak_separation=0)
     with pytest.raises(ValueError, match="max_spread"):
         fo.FocusParams(max_spread=0.0)
+    with pytest.raises(ValueError, match="locality"):
+        fo.FocusParams(locality=-1.0)
+    with pytest.raises(ValueError, match="narrow_ratio"):
+        fo.FocusParams(narrow_ratio=2.0)
 
 
 # --- through the pipeline ------------------------------------------------------------------
