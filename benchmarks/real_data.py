@@ -1,7 +1,9 @@
 """``make real``: every real stack in ``../shared/data/real/`` through the pipeline, with defaults.
 
-For each stack: ``dfd ingest``, ``dfd register``, ``dfd depth``, ``dfd aif``, then the depth PNG
-and the all-in-focus PNG under ``out/real/<name>/``, and a ``summary.json`` with the timings.
+For each stack: ``dfd ingest``, ``dfd register``, ``dfd depth``, ``dfd aif``, ``dfd propagate``,
+then the depth PNG (as measured, and with pixels filled by the propagation) and the
+all-in-focus PNG under ``out/real/<name>/``, and a ``summary.json`` with the timings and
+valid fractions.
 ``--docs DIR`` also writes small JPEG versions (at most ``--width`` px wide) for the README,
 beside a small copy of pcb-7's ``expected.jpg`` (the focus-stack project's result, MIT).
 """
@@ -14,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 from PIL import Image
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -59,8 +62,10 @@ def main() -> int:
         times = {"ingest": dfd("ingest", "-q", "--overwrite", dump, store),
                  "register": dfd("register", "-q", store),
                  "depth": dfd("depth", "-q", store),
-                 "aif": dfd("aif", "-q", store)}
+                 "aif": dfd("aif", "-q", store),
+                 "propagate": dfd("propagate", "-q", store)}
         dfd("export", store, "--array", "depth", "--out", out / "depth.png")
+        dfd("export", store, "--array", "depth_propagated", "--out", out / "depth_propagated.png")
         dfd("export", store, "--array", "aif", "--out", out / "aif.png")
         import zarr
 
@@ -69,9 +74,14 @@ def main() -> int:
                          list(g["registered"].shape), "crop": g["registered"].attrs["dfd"]["crop"],
                          "method": g["depth"].attrs["dfd"]["method"],
                          "depth_unit": g.attrs["dfd"]["depth_unit"],
+                         "valid": round(float(np.isfinite(g["depth"][...]).mean()), 3),
+                         "valid_propagated": round(float(
+                             np.isfinite(g["depth_propagated"][...]).mean()), 3),
                          "seconds": {k: round(v, 2) for k, v in times.items()}}
         if args.docs is not None:
             small(out / "depth.png", args.docs / f"{name}-depth.jpg", args.width)
+            small(out / "depth_propagated.png", args.docs / f"{name}-depth-propagated.jpg",
+                  args.width)
             small(out / "aif.png", args.docs / f"{name}-aif.jpg", args.width)
             expected = dump / "expected.jpg"
             if expected.exists():

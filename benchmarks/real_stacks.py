@@ -45,8 +45,10 @@ SPARSIFICATION_GROUPS = {
     "gravel, grass (the first six)": lambda k: k.split("/")[1] in ("gravel", "grass"),
     "fluorescence, vessels": lambda k: k.split("/")[1] in ("fluorescence", "vessels"),
     "steps (texture edges = depth edges)": lambda k: k.endswith("/steps")}
-# the depth-from-focus defaults before the uniqueness and spread tests (for comparison)
-DFF_BEFORE = {"window_sigma": 0.8, "peak_separation": 1000, "max_spread": 1e9}
+# the depth-from-focus defaults before issue 18 (for comparison): 0.8 px window, 5-point fits
+# everywhere, no uniqueness, spread or locality tests (the noise model is today's)
+DFF_BEFORE = {"window_sigma": 0.8, "narrow_ratio": 0.0, "peak_separation": 1000,
+              "max_spread": 1e9, "locality": 0.0}
 
 
 def stored(dump: Path) -> Path:
@@ -165,9 +167,12 @@ def run_uncalibrated(args: argparse.Namespace) -> dict[str, Any]:
             means = []
             for m in ("dff_before", "dff", "geometric_k3"):
                 done = [r[m] for r in part if m in r and np.isfinite(r[m]["rms"])]
-                means.append(f"**{np.mean([v['rms'] for v in done]):.3f}** "
-                             f"({100 * np.mean([v['valid_fraction'] for v in done]):.0f} % "
-                             "valid)" if len(done) == len(part) else "")
+                text = (f"**{np.mean([v['rms'] for v in done]):.3f}** "
+                        f"({100 * np.mean([r[m]['valid_fraction'] for r in part]):.0f} % "
+                        "valid)") if done else ""
+                if done and len(done) < len(part):
+                    text += f", RMS of the {len(done)} with a depth"
+                means.append(text)
             lines.append(f"| {label} | | {means[0]} | {means[1]} | {means[2]} |")
     result["markdown"] = "\n".join(lines)
     return result

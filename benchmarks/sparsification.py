@@ -26,7 +26,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-FRACTIONS = np.round(np.linspace(0.05, 1.0, 20), 2)
+# fine steps at the low end, where methods that refuse most of a low-contrast scene end
+FRACTIONS = np.round(np.concatenate([[0.0025, 0.005, 0.01, 0.02, 0.03, 0.04],
+                                     np.linspace(0.05, 1.0, 20)]), 4)
 
 
 def sparsification(depth: NDArray, confidence: NDArray, truth: NDArray,
@@ -103,9 +105,12 @@ def plot_curves(panels: dict[str, dict[str, dict[str, Any]]], out: str | Path,
                 y = np.array([np.nan if v is None else v for v in c[key]], float)
                 ax.plot(f, y, style, color=colours[i % len(colours)],
                         label=label if key == "rms" else None)
+        reach = max((f for c in curves.values()
+                     for f, v in zip(c["fractions"], c["rms"], strict=True) if v is not None),
+                    default=1.0)
         ax.set_title(name, fontsize=10)
         ax.set_xlabel("fraction of pixels kept (most confident first)")
-        ax.set_xlim(0, 1)
+        ax.set_xlim(0, min(1.0, 1.1 * reach))
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel(ylabel)

@@ -26,10 +26,12 @@ def export(store: Path, name: str, out: Path, index: int | None) -> None:
     arr = require_array(group, name)
     data = np.asarray(arr[...] if index is None else _plane(arr, index, name))
     leaf = name.split("/")[-1]
-    depth_like = leaf in ("depth", "delta_sigma", "aif_index", "blur", "blur_edges")
-    unit = dfd_attrs(group).get("depth_unit") if leaf == "depth" else (
+    depth_like = leaf in ("depth", "depth_propagated", "delta_sigma", "aif_index", "blur",
+                          "blur_edges")
+    unit = dfd_attrs(group).get("depth_unit") if leaf in ("depth", "depth_propagated") else (
         "px" if leaf in ("delta_sigma", "blur", "blur_edges") else None)
-    cmap = "turbo" if depth_like else ("magma" if leaf == "confidence" else None)
+    cmap = "turbo" if depth_like else (
+        "magma" if leaf in ("confidence", "confidence_propagated") else None)
     write_array(data, out, leaf, unit, cmap)
     click.echo(f"export: {name} → {out}", err=True)
 
