@@ -79,7 +79,7 @@ def stack_noise_model(frames: NDArray, max_side: int = 1024, bins: int = 16) -> 
         return NoiseModel(0.0, 0.0, 0.0)
     overall = min(noise_sigma(f) for f in crop)
     if len(crop) > 1:
-        k = int(np.argmin([np.mean(np.abs(b - a)) for a, b in zip(crop[:-1], crop[1:])]))
+        k = int(np.argmin(np.mean(np.abs(np.diff(crop, axis=0)), axis=(1, 2))))
         residual = (crop[k + 1] - crop[k]) / math.sqrt(2.0)
         level_image = 0.5 * (crop[k] + crop[k + 1])
     else:
