@@ -20,7 +20,7 @@ def propagate(store: Path, method: str | None, config_file: str | None,
     from pipeline.stages.propagate import run_propagate
 
     config = cli_config(config_file, settings, [("propagation", "method", "--method", method)])
-    summary = run_propagate(store, config, quiet=quiet)
+    summary = run_propagate(store, config)
     if not quiet:
         click.echo(f"propagate: {summary['method']} guided by the {summary['guide']}: valid "
                    f"{summary['valid_before']:.3f} → {summary['valid_after']:.3f} in "

@@ -183,6 +183,7 @@ def build_config(layers: Sequence[Layer]) -> PipelineConfig:
     for layer in layers:
         _check_known(layer)
     sections = {}
+    sources: dict[tuple[str, str], str] = {}
     for section, section_type in SECTIONS.items():
         names = _field_names(section_type)
         hints = get_type_hints(section_type)
@@ -200,7 +201,14 @@ def build_config(layers: Sequence[Layer]) -> PipelineConfig:
             key = _key_of_error(e, section_type)
             where = origin[key].where(section, key) if key in origin else f"{section}.{key}"
             raise InputError(where, getattr(e, "message", str(e))) from None
-    return PipelineConfig(**sections)
+        sources.update({(section, key): layer.where(section, key)
+                        for key, layer in origin.items() if layer.label != DEFAULT_PRESET})
+    config = PipelineConfig(**sections)
+    object.__setattr__(config, "_sources", sources)  # read by PipelineConfig.source_of
+    return config
+
+
+DEFAULT_PRESET = str(CONFIG_DIR / "pipeline" / "default.toml")
 
 
 def default_layer() -> Layer:

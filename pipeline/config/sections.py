@@ -22,9 +22,12 @@ from kernels.defocus_map.reference import DefocusMapParams
 from kernels.focus import FocusParams
 from kernels.geometric.reference import GeometricParams
 from kernels.mrf.reference import MRFParams
+from kernels.optics import BLUR_DEPTH_MODELS
 from kernels.propagation import PropagationParams
 from kernels.registration import RegistrationParams
 from kernels.scale_space import BlurBank
+from kernels.stereo.reference import StereoParams
+from kernels.structured_light.reference import FitParams
 
 
 class ConfigValueError(ValueError):
@@ -294,10 +297,14 @@ class DffConfig(FocusParams):
 class AifConfig(AifParams):
     """``[aif]``: ``dfd aif`` (:mod:`kernels.aif`, seed 004)."""
 
+    method: str = "sr"
     input: str | None = None  # frames | registered | auto; default: as [depth] input
     blend_sigma: float = 1.5
 
+    METHODS: ClassVar[tuple[str, ...]] = ("sr", "pick", "argmax")
+
     def __post_init__(self) -> None:
+        _one_of(self.method, "method", self.METHODS)
         super().__post_init__()
         if self.input is not None:
             _one_of(self.input, "input", DepthConfig.INPUTS)
@@ -305,6 +312,26 @@ class AifConfig(AifParams):
 
     def params(self) -> AifParams:
         return kernel_part(AifParams, self)
+
+
+@dataclass(frozen=True)
+class StereoConfig(StereoParams):
+    """``[stereo]``: ``dfd depth --method stereo`` (seed 003) and how its groups are fused."""
+
+    disparity_range: tuple[int, int] | None = None
+    fusion: str = "confidence"
+
+    FUSIONS: ClassVar[tuple[str, ...]] = ("confidence", "dfeet")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _one_of(self.fusion, "fusion", self.FUSIONS)
+        if self.disparity_range is not None:
+            lo, hi = self.disparity_range
+            _check(lo <= hi, "disparity_range", f"inverted range {list(self.disparity_range)}")
+
+    def params(self) -> StereoParams:
+        return kernel_part(StereoParams, self)
 
 
 @dataclass(frozen=True)
@@ -342,6 +369,33 @@ class PropagationConfig(PropagationParams):
 
 
 @dataclass(frozen=True)
+class StructuredLightConfig(FitParams):
+    """``[structured_light]``: projected stripes (seed 002; :mod:`kernels.structured_light`).
+
+    The kernel's profile fit and fusion, plus: ``model``, the calibration curve (``spline``
+    or ``thin-lens``, :func:`kernels.optics.calibrate_blur_depth`); ``reach``: a pixel whose
+    ``flat − dark`` is below this share of its 99th percentile is not reached by the pattern;
+    ``calibration_crop`` and ``plan_crop``: the central crops (px) the calibration blur and the
+    frames' stripe positions and levels are measured on.
+    """
+
+    model: str = "spline"
+    reach: float = 0.05
+    calibration_crop: int = 512
+    plan_crop: int = 1024
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _one_of(self.model, "model", BLUR_DEPTH_MODELS)
+        _check(0.0 <= self.reach < 1.0, "reach", "must be in [0, 1)")
+        for key in ("calibration_crop", "plan_crop"):
+            _check(getattr(self, key) >= 32, key, "must be >= 32 px")
+
+    def params(self) -> FitParams:
+        return kernel_part(FitParams, self)
+
+
+@dataclass(frozen=True)
 class PipelineConfig:
     """Every section of the pipeline configuration (``configs/pipeline/default.toml``)."""
 
@@ -356,4 +410,13 @@ class PipelineConfig:
     dff: DffConfig = field(default_factory=DffConfig)
     aif: AifConfig = field(default_factory=AifConfig)
     defocus_map: DefocusMapConfig = field(default_factory=DefocusMapConfig)
+    stereo: StereoConfig = field(default_factory=StereoConfig)
+    structured_light: StructuredLightConfig = field(default_factory=StructuredLightConfig)
     propagation: PropagationConfig = field(default_factory=PropagationConfig)
+
+    def source_of(self, section: str, key: str) -> str:
+        """Where the value of ``section.key`` came from, as the user typed it: ``--device
+        (depth.device)``, ``DFD_BACKEND (depth.backend)``, ``my.toml: depth.backend``; the
+        key itself for a default. The loader records it (:func:`pipeline.config.build_config`).
+        """
+        return self.__dict__.get("_sources", {}).get((section, key), f"{section}.{key}")

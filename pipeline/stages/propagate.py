@@ -24,7 +24,13 @@ from pipeline import __version__
 from pipeline.config import PipelineConfig
 from pipeline.errors import InputError
 from pipeline.methods.base import intensity_scale
-from pipeline.store.layout import OutputSpec, StagedOutputs, open_store, require_array
+from pipeline.store.layout import (
+    OutputSpec,
+    StagedOutputs,
+    open_store,
+    require_array,
+    writing,
+)
 
 
 def guide_image(group: Any, shape: tuple[int, int]) -> tuple[np.ndarray, str]:
@@ -44,10 +50,15 @@ def guide_image(group: Any, shape: tuple[int, int]) -> tuple[np.ndarray, str]:
     return fused, f"sharpest frame of {source}"
 
 
-def run_propagate(store: str | Path, config: PipelineConfig,
-                  quiet: bool = False) -> dict[str, Any]:
+def run_propagate(store: str | Path, config: PipelineConfig) -> dict[str, Any]:
     """Write ``depth_propagated`` and ``confidence_propagated`` into ``store``."""
     store = Path(store)
+    open_store(store)
+    with writing(store, "dfd propagate"):
+        return _run_propagate(store, config)
+
+
+def _run_propagate(store: Path, config: PipelineConfig) -> dict[str, Any]:
     group = open_store(store)
     depth_array = require_array(group, "depth")
     depth = np.asarray(depth_array[...], np.float32)
@@ -73,7 +84,8 @@ def run_propagate(store: str | Path, config: PipelineConfig,
         "stage": "propagate", "version": __version__,
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
         "parameters": asdict(params), "guide": guide_from, "filled_fraction": filled,
-        "depth_method": source.get("method"), "input": source.get("input", "frames"),
+        "depth_method": source.get("method"), "depth_generation": source.get("generation"),
+        "input": source.get("input", "frames"),
         "crop": source.get("crop", [0, 0]),
     }
     staged.finalize(1, provenance)
