@@ -20,17 +20,24 @@ from pipeline.store.manifest import parse_manifest
 from tests.conftest import run_cli
 
 
-def _texture(shape, seed=0, smooth=1.0):
+def _texture(shape, seed=0, smooth=1.0, weak_from=None):
+    """Smooth random texture; from column ``weak_from`` on, 8 % of its contrast."""
     rng = np.random.default_rng(seed)
-    return ndimage.gaussian_filter(rng.random(shape), smooth).astype(np.float32) * 4
+    t = ndimage.gaussian_filter(rng.random(shape), smooth).astype(np.float32) * 4
+    if weak_from is not None:
+        t[:, weak_from:] = 2.0 + 0.08 * (t[:, weak_from:] - t[:, weak_from:].mean())
+    return t
 
 
-def _stage_stack(shape=(48, 56), n=15, slope=0.5, seed=0, noise=0.002, tilt=True):
-    """Frames of one texture blurred by ``σ = slope·|k − z*|`` with a tilted ``z*`` plane."""
-    sharp = _texture(shape, seed)
+def _stage_stack(shape=(48, 56), n=15, slope=0.5, seed=0, noise=0.002, tilt=True, zstar=None,
+                 weak_from=None):
+    """Frames of one texture blurred by ``σ = slope·|k − z*|`` with a tilted ``z*`` plane (or
+    the given ``zstar``), each pixel blurred by its own σ."""
+    sharp = _texture(shape, seed, weak_from=weak_from)
     h, w = shape
-    zstar = (2.0 + (n - 5.0) * np.arange(w) / (w - 1))[None].repeat(h, 0) if tilt else \
-        np.full(shape, (n - 1) / 2)
+    if zstar is None:
+        zstar = (2.0 + (n - 5.0) * np.arange(w) / (w - 1))[None].repeat(h, 0) if tilt else \
+            np.full(shape, (n - 1) / 2)
     rng = np.random.default_rng(seed + 1)
     ladder = np.linspace(0, slope * n, 8 * n + 1)
     levels = np.stack([ndimage.gaussian_filter(sharp, s, mode="reflect") for s in ladder])
@@ -80,6 +87,18 @@ def test_peak_fit_is_exact_for_its_own_model_on_uneven_spacing(fit, points):
                                atol=1e-9)
 
 
+def test_a_narrow_heavy_tailed_curve_is_fitted_through_three_points():
+    """A focus curve narrow for the frame spacing, with tails heavier than a Gaussian's (a
+    Lorentzian of half-width 0.7 frames): 5 points flatten the log-parabola and pull the
+    vertex towards the nearest frame; the narrow-curve rule fits through 3."""
+    z = np.arange(13.0)
+    centre = np.linspace(4.0, 5.0, 11)
+    curve = (1 / (1 + ((z[:, None] - centre[None]) / 0.7) ** 2))[:, None, :]
+    always_five = fo.focus_peak(curve, z, fo.FocusParams(narrow_ratio=0.0)).position[0]
+    default = fo.focus_peak(curve, z, fo.FocusParams()).position[0]
+    assert np.abs(default - centre).max() < 0.75 * np.abs(always_five - centre).max()
+
+
 def test_peak_at_the_sweep_end_stays_inside_and_loses_confidence():
     positions = np.arange(7.0)
     curve = np.exp(-((positions - 0.0) ** 2) / 2.0)[:, None, None] * np.ones((1, 2, 2))
@@ -111,11 +130,100 @@ def test_confidence_is_low_without_texture_and_high_with_it():
     assert np.mean(blank.confidence < fo.FocusParams().min_confidence) > 0.95
 
 
+def test_a_second_peak_splits_the_confidence():
+    """Two equal peaks 8 frames apart (a window across a depth edge, or an untextured pixel
+    beside a texture edge) leave the confidence near 0; one peak keeps it high."""
+    z = np.arange(21.0)
+    one = np.exp(-((z - 6.0) ** 2) / 2.0) + 0.01
+    two = one + np.exp(-((z - 14.0) ** 2) / 2.0)
+    curves = np.stack([one, two], axis=-1)[:, None, :]
+    conf = fo.focus_peak(curves, z, fo.FocusParams()).confidence[0]
+    assert conf[0] > 0.8 and conf[1] < 0.05
+
+
+def test_pixels_across_a_depth_edge_are_right_or_refused():
+    """A step of 8 frames: the window and stencil of the pixels beside it see both depths.
+    Every pixel reported valid is within a tenth of a frame; only the edge columns go."""
+    zstar = np.full((48, 60), 3.0)
+    zstar[:, 30:] = 11.0
+    frames, _ = _stage_stack((48, 60), zstar=zstar)
+    params = fo.FocusParams()
+    peak = fo.depth_from_focus(frames, np.arange(len(frames), dtype=float), params, 0.002)
+    valid = peak.confidence >= params.min_confidence
+    assert np.abs(peak.position - zstar)[valid].max() < 0.1
+    assert valid[:, np.r_[0:27, 33:60]].mean() > 0.97
+
+
+def test_a_weak_texture_beside_a_strong_one_keeps_its_own_depth():
+    """Texture edge on a depth edge: the right half has 8 % of the left's contrast and is 8
+    frames deeper. Its pixels within a window of the edge see the strong side's energy and
+    peak where the strong side is in focus; the locality term refuses them, so only the
+    column beside the edge, whose 3 × 3 stencil itself reaches across, can still be wrong
+    (without it, two columns are)."""
+    zstar = np.full((48, 64), 3.0)
+    zstar[:, 32:] = 11.0
+    frames, _ = _stage_stack((48, 64), zstar=zstar, weak_from=32)
+    for locality, wrong_columns in ((fo.FocusParams().locality, {32}), (0.0, {32, 33})):
+        params = fo.FocusParams(locality=locality)
+        peak = fo.depth_from_focus(frames, np.arange(len(frames), dtype=float), params, 0.002)
+        valid = peak.confidence >= params.min_confidence
+        wrong = valid & (np.abs(peak.position - zstar) > 1.0)
+        assert set(np.unique(np.nonzero(wrong)[1]).tolist()) <= wrong_columns
+        assert valid[:, 36:].mean() > 0.8  # the weak side is still measured away from the edge
+    assert wrong.sum() > 0  # without the term, some are wrong
+
+
+@pytest.mark.parametrize("full_well", [1000.0, 100.0])
+def test_sensor_noise_alone_is_never_valid(full_well):
+    """A flat scene, half dark and half bright, with Poisson-limited noise: no texture, so no
+    pixel may get a depth. The noise model gives each half its own noise level (one global
+    level, the dark half's mostly, lets 4 of the bright pixels through at 100 e⁻), and the
+    prominence alone, as depth from focus had it before the uniqueness term, lets about
+    0.5 % of all pixels through."""
+    from kernels.noise import stack_noise_model
+    from kernels.render import sensor_noise
+
+    rng = np.random.default_rng(3)
+    scene = np.full((160, 160), 0.05, np.float32)
+    scene[:, 80:] = 0.9
+    frames = np.stack([sensor_noise(scene, rng, full_well, 0.004) for _ in range(21)])
+    params = fo.FocusParams()
+    peak = fo.depth_from_focus(frames, np.arange(21.0), params, stack_noise_model(frames))
+    assert np.count_nonzero(peak.confidence >= params.min_confidence) == 0
+
+
+def test_noise_model_recovers_read_and_shot_noise():
+    """σ² = read² + I/full_well, fitted on a flat two-level scene and on a ramp."""
+    from kernels.noise import stack_noise_model
+    from kernels.render import sensor_noise
+
+    rng = np.random.default_rng(0)
+    ramp = np.tile(np.linspace(0.02, 0.98, 200, dtype=np.float32), (200, 1))
+    for full_well, read in ((30000.0, 0.004), (1000.0, 0.004), (0.0, 0.01)):
+        frames = np.stack([sensor_noise(ramp, rng, full_well, read) for _ in range(3)])
+        model = stack_noise_model(frames)
+        for i in (0.1, 0.5, 0.9):
+            true = np.sqrt(read**2 + (i / full_well if full_well else 0.0))
+            # 16 groups of 2 500 pixels: each median is good to about 2 %
+            fitted = np.sqrt(model.read_variance + model.gain * i)
+            assert fitted == pytest.approx(true, rel=0.08)
+        if not full_well:  # read noise alone: the overall level is the noise everywhere
+            assert model.min_sigma == pytest.approx(read, rel=0.05)
+
+
 def test_params_are_validated():
     with pytest.raises(ValueError, match="measure"):
         fo.FocusParams(measure="laplace")
     with pytest.raises(ValueError, match="fit_points"):
         fo.FocusParams(fit_points=4)
+    with pytest.raises(ValueError, match="peak_separation"):
+        fo.FocusParams(peak_separation=0)
+    with pytest.raises(ValueError, match="max_spread"):
+        fo.FocusParams(max_spread=0.0)
+    with pytest.raises(ValueError, match="locality"):
+        fo.FocusParams(locality=-1.0)
+    with pytest.raises(ValueError, match="narrow_ratio"):
+        fo.FocusParams(narrow_ratio=2.0)
 
 
 # --- through the pipeline ------------------------------------------------------------------

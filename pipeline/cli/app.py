@@ -24,6 +24,7 @@ from pipeline.cli.fuse import fuse
 from pipeline.cli.ingest import ingest
 from pipeline.cli.mesh import mesh
 from pipeline.cli.plan import plan
+from pipeline.cli.propagate import propagate
 from pipeline.cli.register import register
 from pipeline.cli.report import report
 from pipeline.cli.run import run
@@ -38,7 +39,7 @@ def cli() -> None:
 
 
 for command in (ingest, depth, export, simulate, evaluate, demo, mesh, register, aif, backends,
-                bench, plan, fuse, run, report):
+                bench, plan, fuse, run, report, propagate):
     cli.add_command(command)
 
 

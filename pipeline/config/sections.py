@@ -23,6 +23,7 @@ from kernels.focus import FocusParams
 from kernels.geometric.reference import GeometricParams
 from kernels.mrf.reference import MRFParams
 from kernels.optics import BLUR_DEPTH_MODELS
+from kernels.propagation import PropagationParams
 from kernels.registration import RegistrationParams
 from kernels.scale_space import BlurBank
 from kernels.stereo.reference import StereoParams
@@ -361,6 +362,15 @@ class DefocusMapConfig(DefocusMapParams):
 
 
 @dataclass(frozen=True)
+class PropagationConfig(PropagationParams):
+    """``[propagation]``: ``dfd propagate``, edge-aware filling of pixels without depth
+    (:mod:`kernels.propagation`)."""
+
+    def params(self) -> PropagationParams:
+        return kernel_part(PropagationParams, self)
+
+
+@dataclass(frozen=True)
 class StructuredLightConfig(FitParams):
     """``[structured_light]``: projected stripes (seed 002; :mod:`kernels.structured_light`).
 
@@ -404,6 +414,7 @@ class PipelineConfig:
     defocus_map: DefocusMapConfig = field(default_factory=DefocusMapConfig)
     stereo: StereoConfig = field(default_factory=StereoConfig)
     structured_light: StructuredLightConfig = field(default_factory=StructuredLightConfig)
+    propagation: PropagationConfig = field(default_factory=PropagationConfig)
 
     def source_of(self, section: str, key: str) -> str:
         """Where the value of ``section.key`` came from, as the user typed it: ``--device
