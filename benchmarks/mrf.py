@@ -177,8 +177,8 @@ def energy_traces(root: Path, scene: str = "staircase", texture: str = "gravel",
         "ICM, coarse to fine": replace(tile.params, optimizer="icm"),
         "SA, coarse to fine": replace(tile.params, optimizer="sa"),
     }.items():
-        schedule = m.Schedule.from_params(params)
-        refine = m.Schedule.from_params(params, refine=True)
+        schedule = params.schedule()
+        refine = params.schedule(refine=True)
         start = time.perf_counter()
         final, _ = m.solve_coarse_to_fine(model, schedule, params.scales, solver, refine=refine)
         seconds = time.perf_counter() - start

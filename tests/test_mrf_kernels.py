@@ -5,6 +5,7 @@ import pytest
 
 from kernels import get_backend
 from kernels.mrf import reference as mrf
+from kernels.mrf.schedule import Schedule, annealing_buckets
 from kernels.runtime import BackendUnavailable
 from tests.test_mrf_reference import random_model
 
@@ -16,7 +17,7 @@ def fast_solve(request):
     try:
         solve = get_backend(request.param).mrf_solve
         model = random_model(3, 4, 2)
-        solve(model, mrf.winner_take_all(model), mrf.Schedule((), 1))
+        solve(model, mrf.winner_take_all(model), Schedule((), 1))
     except (BackendUnavailable, ImportError) as e:
         pytest.skip(reason=f"{request.param} does not start here: {e}")
     return solve
@@ -35,8 +36,8 @@ def test_icm_labels_are_identical(fast_solve, h, w, levels, seed, origin):
         model = mrf.LabelModel(model.delta_sigma, model.data[:, :1].copy(), model.pairwise,
                                model.weight_x[:, :0].copy(), model.weight_y[:, :1].copy())
     start = mrf.winner_take_all(model)
-    ref = mrf.solve(model, start, mrf.Schedule((), 40), origin, trace=True)
-    got = fast_solve(model, start, mrf.Schedule((), 40), origin, trace=True)
+    ref = mrf.solve(model, start, Schedule((), 40), origin, trace=True)
+    got = fast_solve(model, start, Schedule((), 40), origin, trace=True)
     assert np.array_equal(got.labels, ref.labels)
     assert got.sweeps == ref.sweeps and got.energies == ref.energies
 
@@ -46,7 +47,7 @@ def test_icm_labels_are_identical(fast_solve, h, w, levels, seed, origin):
 @pytest.mark.parametrize("origin", [(0, 0), (3, 8)])
 def test_annealing_labels_are_identical(fast_solve, h, w, levels, seed, origin):
     model = random_model(h, w, levels, seed, smoothness=5.0)
-    schedule = mrf.Schedule(tuple(mrf.annealing_buckets(3.0, 0.05, 12)), 5, seed=seed + 11)
+    schedule = Schedule(tuple(annealing_buckets(3.0, 0.05, 12)), 5, seed=seed + 11)
     start = mrf.winner_take_all(model)
     ref = mrf.solve(model, start, schedule, origin)
     got = fast_solve(model, start, schedule, origin)
@@ -56,7 +57,7 @@ def test_annealing_labels_are_identical(fast_solve, h, w, levels, seed, origin):
 
 def test_coarse_to_fine_is_identical(fast_solve):
     model = random_model(40, 52, 16, seed=9, smoothness=4.0)
-    for schedule in (mrf.Schedule((), 20), mrf.Schedule(tuple(mrf.annealing_buckets(2, 0.1, 6)),
+    for schedule in (Schedule((), 20), Schedule(tuple(annealing_buckets(2, 0.1, 6)),
                                                         4, seed=2)):
         ref, _ = mrf.solve_coarse_to_fine(model, schedule, 3)
         got, _ = mrf.solve_coarse_to_fine(model, schedule, 3, solver=fast_solve)
@@ -68,7 +69,7 @@ def test_unknown_devices_are_a_clear_error():
 
     model = random_model(3, 3, 2)
     with pytest.raises(BackendUnavailable, match="taichi device"):
-        mrf_taichi.solve(model, mrf.winner_take_all(model), mrf.Schedule((), 1), device="tpu")
+        mrf_taichi.solve(model, mrf.winner_take_all(model), Schedule((), 1), device="tpu")
     with pytest.raises(BackendUnavailable, match="no OpenCL device matches"):
         get_backend("opencl", device="no-such-device-xyz").mrf_solve(
-            model, mrf.winner_take_all(model), mrf.Schedule((), 1))
+            model, mrf.winner_take_all(model), Schedule((), 1))

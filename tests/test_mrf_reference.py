@@ -7,6 +7,7 @@ from scipy import ndimage
 from kernels.focused_image import focused_image
 from kernels.geometric import reference as geo
 from kernels.mrf import reference as mrf
+from kernels.mrf.schedule import BUCKETS_PER_T, Schedule
 from kernels.scale_space import BlurBank, blur_levels
 
 
@@ -68,13 +69,13 @@ def test_pairwise_prior_is_the_truncated_quadratic_line_process():
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_icm_energy_never_increases(seed):
     model = random_model(seed=seed)
-    result = mrf.solve(model, mrf.winner_take_all(model), mrf.Schedule((), 50), trace=True)
+    result = mrf.solve(model, mrf.winner_take_all(model), Schedule((), 50), trace=True)
     e = np.array(result.energies)
     assert len(e) >= 3
     assert np.all(np.diff(e) <= 0)
     assert e[-1] < e[0]
     # it stopped because a sweep changed nothing: the labels are a fixed point
-    again = mrf.solve(model, result.labels, mrf.Schedule((), 5))
+    again = mrf.solve(model, result.labels, Schedule((), 5))
     assert again.sweeps == 1 and np.array_equal(again.labels, result.labels)
 
 
@@ -84,7 +85,7 @@ def test_icm_breaks_ties_towards_the_smallest_label():
     model = mrf.LabelModel(ds, data, mrf.pairwise_table(ds, 0.0, 1.0),
                            np.zeros((3, 2), np.int32), np.zeros((2, 3), np.int32))
     labels = np.full((3, 3), 3, np.int32)
-    assert np.all(mrf.solve(model, labels, mrf.Schedule((), 3)).labels == 0)
+    assert np.all(mrf.solve(model, labels, Schedule((), 3)).labels == 0)
 
 
 def test_gibbs_draw_follows_the_bucketed_boltzmann_distribution():
@@ -99,7 +100,7 @@ def test_gibbs_draw_follows_the_bucketed_boltzmann_distribution():
     freq = np.bincount(drawn, minlength=levels) / n
     np.testing.assert_allclose(freq, p, atol=0.01)
     # and the weights are exp(-E/T) to within a bucket
-    expect = np.exp(-e[0] / (bucket * mrf.BUCKETS_PER_T))
+    expect = np.exp(-e[0] / (bucket * BUCKETS_PER_T))
     np.testing.assert_allclose(p, expect / expect.sum(), atol=0.03)
 
 

@@ -1,8 +1,10 @@
-// The MRF optimisers of kernels/mrf.py: one red-black half-sweep per launch.
+// The MRF optimisers of kernels/mrf/reference.py: one red-black half-sweep per launch.
 //
-// Every energy is an int (see kernels/mrf.py: data in quanta, pairwise table times an edge weight
-// in 1/256), so ICM's argmin (ties to the smallest label) and the integer heat-bath draw of
-// simulated annealing make exactly the reference's decisions.
+// Every energy is an int (see kernels/mrf/reference.py: data in quanta, pairwise table times an
+// edge weight in 1/256), so ICM's argmin (ties to the smallest label) and the integer heat-bath
+// draw of simulated annealing make exactly the reference's decisions. Each updated pixel also
+// counts itself in `changed` if its label moved, and writes its local energy change to `delta`
+// (0 for the other colour); `row_sums` adds `delta` to a 64-bit sum per row.
 
 #define CACHE_LEVELS 128
 
@@ -32,10 +34,11 @@ __kernel void half_sweep(__global const int* data,      // (h, w, levels)
                          const int table_len, const int h, const int w, const int levels,
                          const int colour, const int oy, const int ox, const int bucket,
                          const uint seed, const uint counter, const int gibbs,
-                         __global int* changed) {
+                         __global int* changed, __global int* delta) {
     const int x = get_global_id(0);
     const int y = get_global_id(1);
-    if (x >= w || y >= h || ((y + oy + x + ox) & 1) != colour) return;
+    if (x >= w || y >= h) return;
+    if (((y + oy + x + ox) & 1) != colour) { delta[y * w + x] = 0; return; }
     const int old = labels[y * w + x];
     int n[4] = {old, old, old, old};  // left, right, up, down; missing: itself, weight 0
     int wt[4] = {0, 0, 0, 0};
@@ -54,7 +57,9 @@ __kernel void half_sweep(__global const int* data,      // (h, w, levels)
         if (cached) cache[lab] = e;
         if (e < best_e) { best = lab; best_e = e; }
     }
+    const int old_e = cached ? cache[old] : local_energy(data, pairwise, levels, base, old, n, wt);
     int chosen = best;
+    int chosen_e = best_e;
     if (gibbs) {
         int total = 0;
         for (int lab = 0; lab < levels; ++lab) {
@@ -75,7 +80,16 @@ __kernel void half_sweep(__global const int* data,      // (h, w, levels)
                                        - best_e) / bucket, table_len - 1)];
             if (acc > target) { chosen = lab; break; }
         }
+        chosen_e = local_energy(data, pairwise, levels, base, chosen, n, wt);
     }
     if (chosen != old) atomic_inc(changed);
+    delta[y * w + x] = chosen_e - old_e;
     labels[y * w + x] = chosen;
+}
+
+__kernel void row_sums(__global const int* delta, const int w, __global long* out) {
+    const int y = get_global_id(0);
+    long s = 0;
+    for (int x = 0; x < w; ++x) s += delta[y * w + x];
+    out[y] += s;
 }

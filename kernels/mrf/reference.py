@@ -25,8 +25,9 @@ Every energy is an integer (``ENERGY_SCALE`` quanta per nat; the pairwise table 
 optimisers make the same decisions on every backend: ties go to the smallest label, and float
 rounding never enters a comparison.
 
-Optimisers (:func:`solve`), both in red-black (checkerboard) sweeps, so each half-sweep updates
-pixels that do not touch each other:
+Optimisers: the schedule of :mod:`kernels.mrf.schedule` (annealing, then a quench) over
+red-black (checkerboard) half-sweeps, so each half-sweep updates pixels that do not touch each
+other. :class:`ReferenceSweeps` is the half-sweep every backend matches:
 
 - **ICM**: every pixel takes the label of least local energy given its neighbours; the energy
   never increases, and the sweeps stop when a sweep changes nothing.
@@ -67,13 +68,19 @@ from kernels.geometric.reference import (
     data_term,
     side_moments,
 )
+from kernels.mrf.schedule import (
+    BUCKETS_PER_T,
+    ENERGY_SCALE,
+    Schedule,
+    SolveResult,
+    annealing_buckets,
+    run_schedule,
+)
 from kernels.scale_space import BlurBank, blur_levels
 
-ENERGY_SCALE = 1 << 16  # integer quanta per nat
 WEIGHT_ONE = 256  # an edge weight of 1; the pairwise table is in WEIGHT_ONE quanta
 DATA_MAX = 1 << 28  # clip of one data cost (4096 nats above the pixel's best label)
 PAIR_MAX = 1 << 19  # clip of the pairwise table (2048 nats): local sums stay inside int32
-BUCKETS_PER_T = 16  # Gibbs energy buckets per temperature unit
 OPTIMIZERS = ("icm", "sa")
 
 IntArray = NDArray[np.int32]
@@ -125,6 +132,16 @@ class MRFParams:
     @property
     def window_area(self) -> int:
         return (2 * self.window_radius + 1) ** 2
+
+    def schedule(self, refine: bool = False) -> Schedule:
+        """The optimiser's schedule; ``refine``: for a pyramid level below the coarsest, whose
+        annealing starts from ``t_refine`` (it starts from good labels, which a hot start
+        would only scramble)."""
+        if self.optimizer == "icm":
+            return Schedule((), self.iterations, self.seed)
+        t0 = min(self.t_refine, self.t_start) if refine else self.t_start
+        return Schedule(tuple(annealing_buckets(t0, self.t_end, self.iterations)),
+                        self.quench, self.seed)
 
     @property
     def total_sweeps(self) -> int:
@@ -201,8 +218,8 @@ def data_volume(
 ) -> NDArray[np.float32]:
     """``Φ(y, Δσ_l)`` for every label, ``(H, W, L)``: the moment form of Eq. 25 at one ``Δσ``.
 
-    Equal to :func:`kernels.geometric.reference.data_term` on a constant map, but each label reads one
-    bank interval, so its cost is three array operations.
+    Equal to :func:`kernels.geometric.reference.data_term` on a constant map, but each label
+    reads one bank interval, so its cost is three array operations.
     """
     out = np.empty((len(delta_sigma),) + negative.p.shape[1:], np.float32)
     for n, ds in enumerate(delta_sigma):
@@ -404,54 +421,6 @@ def gibbs_weights(levels: int) -> IntArray:
     return table
 
 
-@dataclass(frozen=True)
-class Schedule:
-    """What :func:`solve` runs: Gibbs sweeps with energy ``buckets`` (quanta; one per sweep),
-    then at most ``quench`` ICM sweeps, stopping when one changes nothing."""
-
-    buckets: tuple[int, ...]
-    quench: int
-    seed: int = 0
-
-    @classmethod
-    def from_params(cls, params: MRFParams, refine: bool = False) -> Schedule:
-        """The schedule of ``params``; ``refine``: for a pyramid level below the coarsest, whose
-        annealing starts from ``t_refine`` (it starts from good labels, which a hot start
-        would only scramble)."""
-        if params.optimizer == "icm":
-            return cls((), params.iterations, params.seed)
-        t0 = min(params.t_refine, params.t_start) if refine else params.t_start
-        return cls(tuple(annealing_buckets(t0, params.t_end, params.iterations)),
-                   params.quench, params.seed)
-
-
-def annealing_temperatures(t_start: float, t_end: float, sweeps: int) -> NDArray[np.float64]:
-    """``T_s = T_0 (T_1/T_0)^{s/(n−1)}`` in nats."""
-    if sweeps <= 0:
-        return np.zeros(0)
-    if sweeps == 1:
-        return np.array([t_start])
-    return t_start * (t_end / t_start) ** (np.arange(sweeps) / (sweeps - 1))
-
-
-def annealing_buckets(t_start: float, t_end: float, sweeps: int) -> list[int]:
-    """The integer bucket width of each temperature: ``T_s·ENERGY_SCALE/BUCKETS_PER_T``, ≥ 1."""
-    t = annealing_temperatures(t_start, t_end, sweeps)
-    return [max(1, int(round(v * ENERGY_SCALE / BUCKETS_PER_T))) for v in t]
-
-
-# --- the optimisers (reference) --------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class SolveResult:
-    """Labels at the end, sweeps run, and (when asked) the energy after the start and each sweep."""
-
-    labels: IntArray
-    sweeps: int
-    energies: tuple[int, ...] = ()
-
-
 def gibbs_draw(e: IntArray, bucket: int, table: IntArray, r: NDArray[np.uint32]) -> IntArray:
     """One heat-bath draw per row of local energies ``e`` ``(n, L)`` (module docstring)."""
     k = np.minimum((e - e.min(axis=1, keepdims=True)) // bucket, len(table) - 1)
@@ -461,6 +430,48 @@ def gibbs_draw(e: IntArray, bucket: int, table: IntArray, r: NDArray[np.uint32])
     return np.count_nonzero(cum <= target[:, None], axis=1).astype(np.int32)
 
 
+class ReferenceSweeps:
+    """The half-sweeps of :func:`kernels.mrf.schedule.run_schedule` in NumPy: the reference
+    every backend's half-sweep matches.
+
+    ``origin`` is the image position of ``labels[0, 0]``: the checkerboard colours and the random
+    numbers are those of the whole image, so a tile with enough halo equals the whole image.
+    """
+
+    def __init__(self, model: LabelModel, labels: IntArray, seed: int,
+                 origin: tuple[int, int] = (0, 0)) -> None:
+        self.model, self.seed = model, seed
+        self.shape = model.shape
+        self.pixels = self.shape[0] * self.shape[1]
+        self.flat = np.array(labels, dtype=np.int32).ravel()
+        self.colours = _colours(model, origin)
+        data = model.data.reshape(-1, model.levels)
+        self.per_colour = [np.ascontiguousarray(data[c.index]) for c in self.colours]
+        self.table = gibbs_weights(model.levels)
+        self.changed, self.delta = 0, 0
+
+    def half_sweep(self, colour: int, bucket: int, counter: int, gibbs: bool) -> None:
+        c = self.colours[colour]
+        e = _local_energies(self.model, self.flat, c, self.per_colour[colour])
+        old = self.flat[c.index]
+        if gibbs:
+            new = gibbs_draw(e, bucket, self.table, random_u32(self.seed, counter, c.y, c.x))
+        else:
+            new = np.argmin(e, axis=1).astype(np.int32)
+        rows = np.arange(len(new))
+        self.delta += int(e[rows, new].sum(dtype=np.int64) - e[rows, old].sum(dtype=np.int64))
+        self.changed += int(np.count_nonzero(new != old))
+        self.flat[c.index] = new
+
+    def changes(self) -> tuple[int, int]:
+        out = (self.changed, self.delta)
+        self.changed, self.delta = 0, 0
+        return out
+
+    def labels(self) -> IntArray:
+        return self.flat.reshape(self.shape).copy()
+
+
 def solve(
     model: LabelModel,
     labels: IntArray,
@@ -468,39 +479,10 @@ def solve(
     origin: tuple[int, int] = (0, 0),
     trace: bool = False,
 ) -> SolveResult:
-    """Run the schedule from ``labels``: the reference every backend's ``mrf_solve`` matches.
-
-    ``origin`` is the image position of ``labels[0, 0]``: the checkerboard colours and the random
-    numbers are those of the whole image, so a tile with enough halo equals the whole image.
-    """
-    h, w = model.shape
-    flat = np.array(labels, dtype=np.int32).ravel()
-    colours = _colours(model, origin)
-    data = model.data.reshape(-1, model.levels)
-    per_colour = [np.ascontiguousarray(data[c.index]) for c in colours]
-    table = gibbs_weights(model.levels)
-    energies = [energy(model, flat.reshape(h, w))] if trace else []
-    sweeps = 0
-    for s, bucket in enumerate(schedule.buckets):
-        for c, (colour, d) in enumerate(zip(colours, per_colour, strict=True)):
-            e = _local_energies(model, flat, colour, d)
-            r = random_u32(schedule.seed, 2 * s + c, colour.y, colour.x)
-            flat[colour.index] = gibbs_draw(e, bucket, table, r)
-        sweeps += 1
-        if trace:
-            energies.append(energy(model, flat.reshape(h, w)))
-    for _ in range(schedule.quench):
-        changed = 0
-        for colour, d in zip(colours, per_colour, strict=True):
-            new = np.argmin(_local_energies(model, flat, colour, d), axis=1).astype(np.int32)
-            changed += int(np.count_nonzero(new != flat[colour.index]))
-            flat[colour.index] = new
-        sweeps += 1
-        if trace:
-            energies.append(energy(model, flat.reshape(h, w)))
-        if changed == 0:
-            break
-    return SolveResult(flat.reshape(h, w), sweeps, tuple(energies))
+    """Run ``schedule`` from ``labels`` with :class:`ReferenceSweeps`; ``trace``: the energy
+    after the start and each sweep."""
+    start = energy(model, labels) if trace else None
+    return run_schedule(ReferenceSweeps(model, labels, schedule.seed, origin), schedule, start)
 
 
 Solver = Callable[..., SolveResult]
@@ -575,7 +557,7 @@ def solve_coarse_to_fine(
             labels = np.ascontiguousarray(
                 labels.repeat(2, axis=0).repeat(2, axis=1)[: m.shape[0], : m.shape[1]])
         use = schedule if level == len(models) - 1 or refine is None else refine
-        step = Schedule(use.buckets, use.quench, level_seed(use.seed, level))
+        step = use.with_seed(level_seed(use.seed, level))
         o = (origin[0] >> level, origin[1] >> level)
         results.append(solver(m, labels, step, o, trace=trace))
         labels = results[-1].labels
@@ -790,8 +772,8 @@ def solve_pair(
     trace: bool = False,
 ) -> PairField:
     """Optimise one pair's model and derive ``Δσ``, residual and confidence from the MAP."""
-    result, _ = solve_coarse_to_fine(model, Schedule.from_params(params), params.scales, solver,
-                                     origin, trace, Schedule.from_params(params, refine=True))
+    result, _ = solve_coarse_to_fine(model, params.schedule(), params.scales, solver,
+                                     origin, trace, params.schedule(refine=True))
     labels = result.labels
     start = subpixel_delta_sigma(model, labels)
     phi_map = np.maximum(data_term(start, neg, pos, bank), 0.0)

@@ -1,10 +1,11 @@
-"""The MRF optimisers of :mod:`kernels.mrf.reference` as Taichi kernels (CPU, CUDA or Vulkan).
+"""The MRF half-sweep of :mod:`kernels.mrf.reference` as a Taichi kernel (CPU, CUDA or Vulkan).
 
 One kernel runs a half-sweep: every pixel of one checkerboard colour computes its local energy
-for each label in integers, exactly as :func:`kernels.mrf.reference.solve` does, and takes the least one
-(ICM, ties to the smallest label) or draws from the integer heat bath with the same
-counter-based random number (simulated annealing). The labels it returns are therefore identical
-to the reference's, bit for bit, on every architecture.
+for each label in integers, exactly as :class:`kernels.mrf.reference.ReferenceSweeps` does, and
+takes the least one (ICM, ties to the smallest label) or draws from the integer heat bath with
+the same counter-based random number (simulated annealing). The schedule is
+:func:`kernels.mrf.schedule.run_schedule`'s, so the labels are identical to the reference's, bit
+for bit, on every architecture.
 
 ``device``: ``None`` or ``"cpu"``, ``"cuda"``, ``"vulkan"``, or ``"gpu"`` (CUDA, then Vulkan).
 (No ``from __future__ import annotations`` here: Taichi reads the kernels' annotations as types.)
@@ -15,7 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from kernels.mrf.reference import LabelModel, Schedule, SolveResult, energy, gibbs_weights
+from kernels.mrf.reference import LabelModel, energy, gibbs_weights
+from kernels.mrf.schedule import Schedule, SolveResult, run_schedule
 from kernels.runtime import BackendUnavailable, init_taichi, taichi_info, taichi_lock
 
 
@@ -66,11 +68,10 @@ def _kernels() -> Any:
                    wx: i32nd2, wy: i32nd2, labels: i32nd2,
                    table: ti.types.ndarray(dtype=ti.i32, ndim=1), colour: ti.i32,
                    oy: ti.i32, ox: ti.i32, bucket: ti.i32, seed: ti.u32, counter: ti.u32,
-                   gibbs: ti.i32) -> ti.i32:
+                   gibbs: ti.i32, totals: ti.types.ndarray(dtype=ti.i64, ndim=1)):
         h, w = labels.shape[0], labels.shape[1]
         levels = data.shape[2]
         last = table.shape[0] - 1
-        changed = 0
         for y, x in ti.ndrange(h, w):
             if (y + oy + x + ox) % 2 == colour:
                 old = labels[y, x]
@@ -90,7 +91,7 @@ def _kernels() -> Any:
                     e = local_energy(data, pairwise, y, x, lab, n0, n1, n2, n3, w0, w1, w2, w3)
                     if e < best_e:
                         best, best_e = lab, e
-                new = best
+                new, new_e = best, best_e
                 if gibbs != 0:
                     total = 0
                     for lab in range(levels):
@@ -108,11 +109,12 @@ def _kernels() -> Any:
                                          w0, w1, w2, w3)
                         acc += table[ti.min((e - best_e) // bucket, last)]
                         if found == 0 and acc > target:
-                            new, found = lab, 1
+                            new, new_e, found = lab, e, 1
+                old_e = local_energy(data, pairwise, y, x, old, n0, n1, n2, n3, w0, w1, w2, w3)
                 if new != old:
-                    changed += 1
+                    totals[0] += 1
+                    totals[1] += ti.cast(new_e - old_e, ti.i64)
                 labels[y, x] = new
-        return changed
 
     return half_sweep
 
@@ -125,6 +127,38 @@ def _device_array(ti: Any, a: np.ndarray) -> Any:
     out = ti.ndarray(dtype=ti.i32, shape=a.shape)
     out.from_numpy(a)
     return out
+
+
+class TaichiSweeps:
+    """:class:`kernels.mrf.schedule.HalfSweeps` on Taichi ndarrays (labels stay on the device
+    until :meth:`labels`); the kernel adds the changed labels and the energy change up in a
+    two-element ``i64`` array. Runs under :func:`kernels.runtime.taichi_lock`."""
+
+    def __init__(self, ti: Any, model: LabelModel, labels: np.ndarray, seed: int,
+                 origin: tuple[int, int]) -> None:
+        self.ti, self.kernel = ti, _kernels()
+        self.pixels = model.shape[0] * model.shape[1]
+        self.args = [_device_array(ti, a) for a in (model.data, model.pairwise, model.weight_x,
+                                                    model.weight_y)]
+        self.lab = _device_array(ti, labels)
+        self.table = _device_array(ti, gibbs_weights(model.levels))
+        self.totals = ti.ndarray(dtype=ti.i64, shape=(2,))
+        self.totals.fill(0)
+        self.origin = tuple(int(v) for v in origin)
+        self.seed = seed & 0xFFFFFFFF
+
+    def half_sweep(self, colour: int, bucket: int, counter: int, gibbs: bool) -> None:
+        oy, ox = self.origin
+        self.kernel(*self.args, self.lab, self.table, colour, oy, ox, int(bucket), self.seed,
+                    counter, int(gibbs), self.totals)
+
+    def changes(self) -> tuple[int, int]:
+        changed, delta = (int(v) for v in self.totals.to_numpy())
+        self.totals.fill(0)
+        return changed, delta
+
+    def labels(self) -> np.ndarray:
+        return self.lab.to_numpy()
 
 
 def solve(
@@ -140,31 +174,8 @@ def solve(
     """:func:`kernels.mrf.reference.solve` on Taichi: the same schedule, the same labels."""
     ti = _start(device, threads)
     with taichi_lock():
-        half_sweep = _kernels()
-        args = [_device_array(ti, a) for a in (model.data, model.pairwise, model.weight_x,
-                                               model.weight_y)]
-        lab = _device_array(ti, labels)
-        table = _device_array(ti, gibbs_weights(model.levels))
-        oy, ox = (int(v) for v in origin)
-        energies = [energy(model, labels)] if trace else []
-        sweeps = 0
-        seed = schedule.seed & 0xFFFFFFFF
-        for s, bucket in enumerate(schedule.buckets):
-            for c in (0, 1):
-                half_sweep(*args, lab, table, c, oy, ox, int(bucket), seed, 2 * s + c, 1)
-            sweeps += 1
-            if trace:
-                energies.append(energy(model, lab.to_numpy()))
-        for _ in range(schedule.quench):
-            changed = sum(half_sweep(*args, lab, table, c, oy, ox, 1, seed, 0, 0)
-                          for c in (0, 1))
-            sweeps += 1
-            if trace:
-                energies.append(energy(model, lab.to_numpy()))
-            if changed == 0:
-                break
-        out = lab.to_numpy()
-    return SolveResult(out, sweeps, tuple(energies))
+        sweeps = TaichiSweeps(ti, model, labels, schedule.seed, origin)
+        return run_schedule(sweeps, schedule, energy(model, labels) if trace else None)
 
 
 def describe(device: str | None = None, threads: int | None = None) -> dict[str, Any]:
