@@ -5,7 +5,7 @@ import hashlib
 import numpy as np
 import pytest
 
-from kernels import get_backend
+from kernels import BackendSpec, get_backend
 from kernels.mrf import reference as mrf
 from kernels.mrf.schedule import Schedule, annealing_buckets
 from kernels.runtime import BackendUnavailable
@@ -15,7 +15,7 @@ from tests.test_mrf_reference import random_model
 @pytest.fixture(params=("numpy", "taichi", "opencl"))
 def solve(request):
     try:
-        solve = get_backend(request.param).mrf_solve
+        solve = get_backend(BackendSpec(request.param)).mrf_solve
         model = random_model(3, 4, 2)
         solve(model, mrf.winner_take_all(model), Schedule((), 1))
     except (BackendUnavailable, ImportError) as e:

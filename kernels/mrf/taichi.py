@@ -18,27 +18,7 @@ import numpy as np
 
 from kernels.mrf.reference import LabelModel, energy, gibbs_weights
 from kernels.mrf.schedule import Schedule, SolveResult, run_schedule
-from kernels.runtime import BackendUnavailable, init_taichi, taichi_info, taichi_lock
-
-
-def _arch(device: str | None) -> list[str]:
-    if device in (None, "cpu"):
-        return ["cpu"]
-    if device == "gpu":
-        return ["cuda", "vulkan"]
-    if device in ("cuda", "vulkan"):
-        return [device]
-    raise BackendUnavailable(f"taichi device must be cpu, cuda, vulkan or gpu, got {device!r}")
-
-
-def _start(device: str | None, threads: int | None) -> Any:
-    errors = []
-    for arch in _arch(device):
-        try:
-            return init_taichi(arch, threads)
-        except BackendUnavailable as e:
-            errors.append(str(e))
-    raise BackendUnavailable("; ".join(errors))
+from kernels.runtime import start_taichi, taichi_info, taichi_lock
 
 
 @functools.cache
@@ -172,13 +152,13 @@ def solve(
     threads: int | None = None,
 ) -> SolveResult:
     """:func:`kernels.mrf.reference.solve` on Taichi: the same schedule, the same labels."""
-    ti = _start(device, threads)
+    ti = start_taichi(device, threads)
     with taichi_lock():
         sweeps = TaichiSweeps(ti, model, labels, schedule.seed, origin)
         return run_schedule(sweeps, schedule, energy(model, labels) if trace else None)
 
 
 def describe(device: str | None = None, threads: int | None = None) -> dict[str, Any]:
-    ti = _start(device, threads)
+    ti = start_taichi(device, threads)
     return {"backend": "taichi", "device": taichi_info().get("arch"),
             "threads": threads, "versions": {"taichi": ".".join(map(str, ti.__version__))}}
