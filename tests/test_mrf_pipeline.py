@@ -88,10 +88,11 @@ def test_mrf_tiles_with_the_exact_halo_equal_the_whole_image(tmp_path):
         run_depth(tiled, config, quiet=True)
         a, b = zarr.open_group(whole, mode="r"), zarr.open_group(tiled, mode="r")
         assert not b.attrs["dfd"]["arrays"]["depth"]["parameters"]["whole_image"]
-        # the relaxation and the confidence's belief propagation run in float32, which turns
-        # float64-level differences between tile and whole image into ~1e-5 relative ones;
-        # a label step (1/12 of the interval here) is far larger
-        for name in ("pairs/delta_sigma", "pairs/confidence", "depth", "aif"):
+        # the labels are integers and equal; the refinement (float32 Chebyshev stencils) and the
+        # confidence's window (recursive filters from the block's edge, so weights of e^-20 and
+        # less differ) turn float64-level differences between tile and whole image into
+        # ~1e-5 relative ones at most; a label step (1/12 of the range here) is far larger
+        for name in ("pairs/delta_sigma", "pairs/residual", "depth", "confidence", "aif"):
             np.testing.assert_allclose(b[name][...], a[name][...], rtol=2e-5, atol=1e-6,
                                        equal_nan=True, err_msg=f"{optimizer} {name}")
 

@@ -1,14 +1,12 @@
-"""The NumPy reference of the MRF method (Ban et al. 2022, §2.1; kernels/mrf.py)."""
+"""The NumPy reference of the discrete MRF model (Ban et al. 2022, §2.1; kernels/mrf)."""
 
 import numpy as np
 import pytest
 from scipy import ndimage
 
 from kernels.focused_image import focused_image
-from kernels.geometric import reference as geo
 from kernels.mrf import reference as mrf
 from kernels.mrf.schedule import BUCKETS_PER_T, Schedule
-from kernels.scale_space import BlurBank, blur_levels
 
 
 def random_model(h=19, w=23, levels=9, seed=0, smoothness=3.0, truncation=1.0):
@@ -118,7 +116,7 @@ def test_random_numbers_are_counter_based():
 def test_coarser_model_is_a_quarter_of_the_fine_energy_of_block_constant_labels():
     m = random_model(12, 16, 7, seed=4)
     # multiples of 4, so that the floored means are exact
-    model = mrf.LabelModel(m.delta_sigma, m.data // 4 * 4, m.pairwise, m.weight_x // 4 * 4,
+    model = mrf.LabelModel(m.values, m.data // 4 * 4, m.pairwise, m.weight_x // 4 * 4,
                            m.weight_y // 4 * 4)
     coarse = mrf.coarser(model)
     assert coarse.shape == (6, 8)
@@ -129,86 +127,26 @@ def test_coarser_model_is_a_quarter_of_the_fine_energy_of_block_constant_labels(
     assert odd.shape == (4, 5) and odd.weight_x.shape == (4, 4) and odd.weight_y.shape == (3, 5)
 
 
-def _pair(true_ds, shape=(48, 64), step=None, seed=5):
-    """Frames with a known relative blur: frame 1 = G(Δσ) * frame 2 for Δσ > 0 (Eq. 22)."""
-    rng = np.random.default_rng(seed)
-    sharp = ndimage.gaussian_filter(rng.random(shape), 0.8).astype(np.float32) * 3
-    base = ndimage.gaussian_filter(sharp, 1.0, mode="reflect", truncate=5)
-    frames = []
-    for ds in (true_ds,) if step is None else true_ds:
-        other = ndimage.gaussian_filter(base, abs(ds), mode="reflect", truncate=5)
-        frames.append((other, base) if ds > 0 else (base, other))
-    if step is None:
-        i1, i2 = frames[0]
-    else:  # left part at the first Δσ, right part at the second
-        i1 = np.where(np.arange(shape[1]) < step, frames[0][0], frames[1][0])
-        i2 = np.where(np.arange(shape[1]) < step, frames[0][1], frames[1][1])
-    noise = rng.normal(0, 0.003, (2,) + shape).astype(np.float32)
-    return np.stack([i1, i2]).astype(np.float32) + noise
-
-
-def _solve(frames, params, interval=(-4.0, 4.0), trace=False, bank=None):
-    bank = bank or BlurBank.covering(4.0, ratio=1.15)
-    lev = [blur_levels(f, bank) for f in frames]
-    contrast = mrf.neighbour_contrast(frames.mean(0))
-    model, nats, neg, pos = mrf.pair_model(lev[0], lev[1], frames[0], frames[1], interval, bank,
-                                           params, 0.003, contrast)
-    return mrf.solve_pair(model, nats, neg, pos, interval, bank, params, 0.003, trace=trace)
-
-
-def test_data_volume_is_the_geometric_data_term_at_each_label():
-    frames = _pair(1.3)
-    bank = BlurBank.covering(4.0)
-    lev = [blur_levels(f, bank) for f in frames]
-    neg = geo.side_moments(lev[0], frames[1], 1)
-    pos = geo.side_moments(lev[1], frames[0], 1)
-    ds = mrf.label_values(-3.0, 3.5, 7)
-    vol = mrf.data_volume(ds, neg, pos, bank)
-    for n, d in enumerate(ds):
-        ref = geo.data_term(np.full(frames.shape[1:], d), neg, pos, bank)
-        np.testing.assert_allclose(vol[..., n], ref, rtol=1e-4, atol=1e-6)
-
-
-@pytest.mark.parametrize("true_ds", [-2.3, 0.9, 2.8])
-def test_mrf_recovers_a_uniform_relative_blur(true_ds):
-    field = _solve(_pair(true_ds), mrf.MRFParams(levels=41, scales=3))
-    inner = field.delta_sigma[8:-8, 8:-8]
-    assert np.median(inner) == pytest.approx(true_ds, abs=0.05)
-    assert np.mean(np.abs(inner - true_ds) < 0.15) > 0.95
-    assert np.median(field.confidence) > 0.2
-
-
-def test_mrf_keeps_a_step_sharp_where_the_windowed_search_smears_it():
-    frames = _pair((-1.5, 2.5), shape=(40, 80), step=40)
-    field = _solve(frames, mrf.MRFParams(levels=41, scales=3))
-    bank = BlurBank.covering(4.0, ratio=1.15)
-    found = geo.search_stack(frames, [(0, 1)], [(-4.0, 4.0)], bank,
-                             geo.GeometricParams(window_radius=3, shiftable_windows=False), 0.003)
-
-    def between(ds):
-        rows = ds[6:-6, 20:60]
-        return np.mean((rows > -1.5 + 0.4) & (rows < 2.5 - 0.4), axis=0).sum()
-
-    assert between(field.delta_sigma) <= 1.5  # pixels per row caught between the two levels
-    assert between(field.delta_sigma) < 0.5 * between(found.delta_sigma[0])
-
-
 @pytest.mark.parametrize("scales", [1, 2])
 def test_annealing_reaches_lower_energy_than_icm(scales):
-    frames = _pair((-1.5, 2.5), shape=(40, 56), step=23, seed=11)
-    frames += np.random.default_rng(2).normal(0, 0.02, frames.shape).astype(np.float32)
-    common = dict(levels=33, scales=scales, smoothness=12.0, truncation=0.5)
-    icm = _solve(frames, mrf.MRFParams(optimizer="icm", **common))
-    sa = _solve(frames, mrf.MRFParams(optimizer="sa", iterations=40, seed=3, **common))
-    assert sa.energy < icm.energy
+    """On a model with a step and noisy data, ICM from the data-only labels stops in a local
+    minimum that annealing gets below."""
+    rng = np.random.default_rng(11)
+    h, w, levels = 40, 56, 33
+    values = np.linspace(0.0, 100.0, levels)
+    truth = np.where(np.arange(w) < 23, 20.0, 75.0)[None].repeat(h, 0)
+    data = 0.02 * (values - truth[..., None]) ** 2 + rng.gamma(1.0, 8.0, (h, w, levels))
+    model = mrf.build_model(data, values, rng.random((h, w)), mrf.MRFParams(
+        smoothness=0.2, truncation=50.0, edge_scale=0.0), contrast=1.0)
+    icm = mrf.MRFParams(optimizer="icm", scales=scales)
+    sa = mrf.MRFParams(optimizer="sa", iterations=40, seed=3, scales=scales)
+    energies = [mrf.energy(model, mrf.solve_coarse_to_fine(
+        model, p.schedule(), scales, refine=p.schedule(refine=True))[0].labels)
+        for p in (icm, sa)]
+    assert energies[1] < energies[0]
 
 
-def test_halo_grows_with_sweeps_and_pyramid_and_is_aligned():
-    bank = BlurBank.covering(3.0)
-    small = mrf.halo(bank, mrf.MRFParams(iterations=2, scales=1, relax=0))
-    assert small == bank.halo + 0 + 1 + 2 * 2 + 1
-    big = mrf.halo(bank, mrf.MRFParams(iterations=5, scales=3))
-    assert big > small and big % 4 == 0
+def test_pyramid_scales_stop_at_a_coarsest_side_of_16():
     assert mrf.pyramid_scales((480, 640), 4) == 4
     assert mrf.pyramid_scales((40, 300), 4) == 2
 
@@ -220,6 +158,10 @@ def test_params_are_validated():
         mrf.MRFParams(optimizer="bp")
     with pytest.raises(ValueError, match="t_end"):
         mrf.MRFParams(t_start=0.1, t_end=1.0)
+    with pytest.raises(ValueError, match="evidence_scale"):
+        mrf.MRFParams(evidence_scale=0.0)
+    with pytest.raises(ValueError, match="curvature"):
+        mrf.MRFParams(curvature=-1.0)
 
 
 def test_focused_image_takes_the_frames_in_focus_and_can_sharpen_them():
@@ -248,17 +190,3 @@ def test_focused_image_takes_the_frames_in_focus_and_can_sharpen_them():
     assert err(sharpened, far) < 0.7 * err(aif, far)  # no noise: the inverse blur pays
     no_depth = focused_image(frames, np.full(depth.shape, np.nan), Sweep())
     assert np.isfinite(no_depth).all() and err(no_depth, left) < 1e-3
-
-
-def test_pairs_in_threads_give_the_sequential_result():
-    rng = np.random.default_rng(8)
-    frames = np.concatenate([_pair(1.1, shape=(30, 41), seed=4), _pair(-0.7, shape=(30, 41))])
-    frames += rng.normal(0, 0.003, frames.shape).astype(np.float32)
-    pairs, intervals = [(0, 1), (1, 2), (2, 3)], [(-3.0, 3.0)] * 3
-    bank = BlurBank.covering(3.0)
-    params = mrf.MRFParams(levels=17, scales=2, optimizer="sa", iterations=6)
-    contrast = mrf.neighbour_contrast(frames.mean(0))
-    one = mrf.mrf_stack(frames, pairs, intervals, bank, params, 0.003, contrast, workers=1)
-    two = mrf.mrf_stack(frames, pairs, intervals, bank, params, 0.003, contrast, workers=2)
-    for name in ("delta_sigma", "residual", "confidence"):
-        np.testing.assert_array_equal(getattr(one, name), getattr(two, name), err_msg=name)

@@ -1,23 +1,19 @@
-"""The Markov-random-field method of Ban et al. 2022, §2.1: the NumPy reference.
+"""The Markov-random-field method of Ban et al. 2022, §2.1: the discrete model (NumPy reference).
 
-For one pair of frames the blur field is a random field over discrete levels of the signed
-relative blur ``Δσ`` (``Δσ|Δσ| = σ1² − σ2²``, see :mod:`kernels.geometric.reference`), and its MAP
-estimate minimises (Eq. 6, 10-11)
+A random field of labels over the pixels, each label a value ``v_l`` (here: depths, in % of the
+working range, see :mod:`kernels.mrf.stack`), whose MAP estimate minimises (Eq. 6, 10-11)
 
-    E(l) = Σ_p d_p(l_p) + λ Σ_{p~q} w_pq · min((Δσ_{l_p} − Δσ_{l_q})², T)
+    E(l) = Σ_p d_p(l_p) + λ Σ_{p~q} w_pq · min((v_{l_p} − v_{l_q})², T)
 
-- **Labels**: ``levels`` values of ``Δσ`` spaced evenly over the pair's constraint interval
-  ``[α, β]`` (Eq. 30-37, 38).
-- **Data term** ``d_p(l) = Φ_p(Δσ_l) / (2 σ_n² |W|)``: the re-blur residual of Eq. 25 over a
-  ``(2R+1)²`` window (the geometric method's exact moment form, :func:`kernels.geometric.reference.
-  side_moments`), in units of the Gaussian noise log-likelihood of Eq. 9 (``δ = σ_n``). Dividing
-  by the window area makes ``Σ_p d_p`` the log-likelihood of the frames for a constant field.
+- **Data term** ``d_p(l)`` in nats: the negative log-likelihood of Eq. 9 (``δ = σ_n``), from the
+  re-blur residual of Eq. 25 (:func:`data_volume`, the geometric method's exact moment form).
 - **Prior**: the line process of Eq. 4-5 with the line field eliminated. A binary line ``ℓ`` on
   each edge costs ``λ·T`` when on and lets the quadratic term drop, so
   ``min_ℓ λ[(1 − ℓ)Δ² + ℓT] = λ·min(Δ², T)``: smooth where ``|Δ| < √T``, a fixed price for a step.
 - **Line-field cue**: the coupling of the blur process to the intensity process's line field
-  (Eq. 5) enters as a weight ``w_pq = 1 / (1 + (ΔI_pq / (s·c))²)`` from the pair's mean image, ``c``
-  the stack's median neighbour difference and ``s`` the ``edge_scale``; ``s = 0`` gives ``w = 1``.
+  (Eq. 5) enters as a weight ``w_pq = 1 / (1 + (ΔI_pq / (s·c))²)`` from the stack's mean image,
+  ``c`` the stack's median neighbour difference and ``s`` the ``edge_scale``; ``s = 0`` gives
+  ``w = 1``.
 - **Grid**: 4-connected.
 
 Every energy is an integer (``ENERGY_SCALE`` quanta per nat; the pairwise table in
@@ -39,35 +35,20 @@ other. :class:`ReferenceSweeps` is the half-sweep every backend matches:
   ``(seed, sweep, y, x)`` (:func:`random_u32`), so a run is reproducible bit for bit on any
   backend and for any tiling.
 
-After optimisation (shared by all backends): a sub-label ``Δσ`` from a parabola through the local
-energies of the MAP label and its two neighbours, a confidence, and the residual ``Φ/|W|``.
-
-Confidence comes from the marginal precision of the MAP field (:func:`marginal_precision`):
-each pixel's data precision (the curvature of ``d`` at the MAP, scaled by the data contrast
-``(mean_l d − d_{l*}) / (mean_l d + κ/2)`` and by the residual's temperature
-``t = max(1, Φ_min/(|W| σ_n²))``) spread over the grid by Gaussian belief propagation through the
-quadratic part of the prior (springs ``2λ w_pq`` on edges whose line is off). A pixel without
-texture thus borrows precision from the textured pixels it is smoothly joined to, less with
-distance, and none across a step. The precision of ``u = Δσ|Δσ|`` becomes
-``c = 1/(1 + var_u/(τU)²)`` as in the geometric method, so K-pair fusion weighs both alike.
+Both run coarse to fine (:func:`solve_coarse_to_fine`) on a pyramid of models that are exactly
+¼ of the finer energy of block-constant labels.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from kernels.geometric.reference import (
-    SideMoments,
-    StackSearch,
-    _levels_needed,
-    data_term,
-    side_moments,
-)
+from kernels.geometric.reference import SideMoments
 from kernels.mrf.schedule import (
     BUCKETS_PER_T,
     ENERGY_SCALE,
@@ -76,7 +57,7 @@ from kernels.mrf.schedule import (
     annealing_buckets,
     run_schedule,
 )
-from kernels.scale_space import BlurBank, blur_levels
+from kernels.scale_space import BlurBank
 
 WEIGHT_ONE = 256  # an edge weight of 1; the pairwise table is in WEIGHT_ONE quanta
 DATA_MAX = 1 << 28  # clip of one data cost (4096 nats above the pixel's best label)
@@ -88,12 +69,13 @@ IntArray = NDArray[np.int32]
 
 @dataclass(frozen=True)
 class MRFParams:
-    """Parameters of the MRF method (defaults tuned on rendered stacks, see README)."""
+    """Parameters of the MRF method; depths in % of the working range (defaults tuned on
+    rendered stacks, see README)."""
 
-    levels: int = 64
-    window_radius: int = 0
-    smoothness: float = 12.0  # λ, nats per px² of Δσ difference
-    truncation: float = 0.5  # T, px² of Δσ difference where a step starts to cost a flat λT
+    levels: int = 64  # depth labels, evenly over the working range
+    window_radius: int = 0  # the data term over (2R+1)² windows in the discrete model
+    smoothness: float = 0.1  # λ, nats per (% of range)² of depth difference
+    truncation: float = 50.0  # T, (% of range)²: a step costs a flat λT beyond √T
     edge_scale: float = 20.0  # line-field cue strength s; 0 switches it off
     optimizer: str = "icm"
     iterations: int = 30  # ICM: sweeps at most; SA: annealing sweeps
@@ -101,19 +83,27 @@ class MRFParams:
     t_start: float = 2.0  # SA: T_0 in nats
     t_end: float = 0.05  # SA: T_{n−1} in nats
     t_refine: float = 0.1  # SA: T_0 on the pyramid levels below the coarsest
+    converge: float = 0.0  # SA: end annealing when a sweep gains less (nats per pixel); 0: off
     seed: int = 0
     scales: int = 4  # pyramid levels, coarse to fine (1: the full-resolution grid only)
-    relax: int = 32  # rounds of the continuous relaxation and of the confidence's BP
-    relax_truncation: float = 6.0  # the relaxation joins edges with Δ² < this × T
-    noise_weight: float = 1.0  # κ, as in the geometric confidence
-    precision_scale: float = 0.01  # τ, as in the geometric confidence
+    relax_truncation: float = 1.0  # refinement: lines where the MAP jumps by > √(this × T)
+    membrane: float = 0.002  # refinement: λ₁, nats per (% of range)² between neighbours
+    curvature: float = 3.0  # refinement: λ₂, nats per (% of range)² of second difference
+    gauss_newton: int = 3  # refinement: outer Gauss-Newton steps
+    relax: int = 100  # refinement: Chebyshev iterations per Gauss-Newton step
+    evidence_scale: float = 3.0  # confidence: the evidence window's scale ℓ (px)
+    noise_weight: float = 2.0  # confidence: κ, the multiple of the white-noise information
+    ambiguity: float = 5.0  # confidence: δ, % of range; the window's data must prefer x to that
+    precision_scale: float = 0.01  # confidence: τ, as a fraction of the working range
 
     def __post_init__(self) -> None:
         if not 2 <= self.levels <= 4096:
             raise ValueError(f"levels must be in [2, 4096], got {self.levels}")
-        if self.window_radius < 0:
-            raise ValueError(f"window_radius must be >= 0, got {self.window_radius}")
-        for name in ("smoothness", "truncation", "edge_scale"):
+        for name in ("window_radius", "gauss_newton", "relax"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("smoothness", "truncation", "edge_scale", "converge", "relax_truncation",
+                     "membrane", "curvature", "noise_weight"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.optimizer not in OPTIMIZERS:
@@ -126,12 +116,9 @@ class MRFParams:
         if not 0 < self.t_end <= min(self.t_start, self.t_refine):
             raise ValueError(f"need 0 < t_end <= t_start and t_refine, got t_end {self.t_end}, "
                              f"t_start {self.t_start}, t_refine {self.t_refine}")
-        if not self.precision_scale > 0:
-            raise ValueError(f"precision_scale must be > 0, got {self.precision_scale}")
-
-    @property
-    def window_area(self) -> int:
-        return (2 * self.window_radius + 1) ** 2
+        for name in ("precision_scale", "evidence_scale", "ambiguity"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
 
     def schedule(self, refine: bool = False) -> Schedule:
         """The optimiser's schedule; ``refine``: for a pyramid level below the coarsest, whose
@@ -141,31 +128,20 @@ class MRFParams:
             return Schedule((), self.iterations, self.seed)
         t0 = min(self.t_refine, self.t_start) if refine else self.t_start
         return Schedule(tuple(annealing_buckets(t0, self.t_end, self.iterations)),
-                        self.quench, self.seed)
+                        self.quench, self.seed, self.converge)
 
     @property
     def total_sweeps(self) -> int:
-        """The most sweeps :func:`solve` runs: what bounds how far information travels."""
+        """The most sweeps one pyramid level runs: what bounds how far information travels."""
         if self.optimizer == "icm":
             return self.iterations
         return self.iterations + self.quench
 
-
-def halo(bank: BlurBank, params: MRFParams) -> int:
-    """Pixels a tile must read beyond its edge so that it equals the whole-image result.
-
-    The data term reads ``bank.halo + R`` pixels. A red-black sweep moves information at most
-    two pixels of its level (red reads black, then black reads the new red), so ``S`` sweeps on
-    pyramid level ``k`` reach ``2^k (2S + 1)`` fine pixels, the ``+1`` for the block a coarse
-    pixel averages; the sub-label step reads one more pixel, the relaxation and the confidence
-    ``relax`` more. Rounded up to a multiple of ``2^(scales−1)``, so that the coarse grids of a
-    tile line up with the whole image's.
-    """
-    sweeps = params.total_sweeps
-    reach = bank.halo + params.window_radius + 1 + params.relax
-    reach += sum((2 * sweeps + 1) << k for k in range(params.scales))
-    align = 1 << (params.scales - 1)
-    return -(-reach // align) * align
+    def optimiser_reach(self) -> int:
+        """How far (fine px) the MAP of a pixel reads: ``S`` red-black sweeps on pyramid level
+        ``k`` move information ``2^k (2S + 1)`` fine pixels (two pixels of the level per sweep,
+        the ``+1`` for the block a coarse pixel averages); the sub-label step one more."""
+        return 1 + sum((2 * self.total_sweeps + 1) << k for k in range(self.scales))
 
 
 def pyramid_scales(shape: tuple[int, int], scales: int, min_side: int = 16) -> int:
@@ -183,14 +159,15 @@ def pyramid_scales(shape: tuple[int, int], scales: int, min_side: int = 16) -> i
 
 @dataclass(frozen=True)
 class LabelModel:
-    """One pair's MRF in integers: what every backend's optimiser reads.
+    """The MRF in integers: what every backend's optimiser reads.
 
-    ``data[y, x, l]`` is ``d_p(l)`` in quanta; ``pairwise[a, b]`` the prior of labels ``a, b`` in
-    ``WEIGHT_ONE`` quanta; ``weight_x[y, x]`` joins ``(y, x)`` and ``(y, x+1)``, ``weight_y[y, x]``
-    joins ``(y, x)`` and ``(y+1, x)``, in 1/``WEIGHT_ONE``. An edge costs ``pairwise[a, b] · w``.
+    ``values[l]`` is label ``l``'s value; ``data[y, x, l]`` is ``d_p(l)`` in quanta;
+    ``pairwise[a, b]`` the prior of labels ``a, b`` in ``WEIGHT_ONE`` quanta; ``weight_x[y, x]``
+    joins ``(y, x)`` and ``(y, x+1)``, ``weight_y[y, x]`` joins ``(y, x)`` and ``(y+1, x)``, in
+    1/``WEIGHT_ONE``. An edge costs ``pairwise[a, b] · w``.
     """
 
-    delta_sigma: NDArray[np.float64]
+    values: NDArray[np.float64]
     data: IntArray
     pairwise: IntArray
     weight_x: IntArray
@@ -203,11 +180,6 @@ class LabelModel:
     @property
     def shape(self) -> tuple[int, int]:
         return int(self.data.shape[0]), int(self.data.shape[1])
-
-
-def label_values(alpha: float, beta: float, levels: int) -> NDArray[np.float64]:
-    """``Δσ_l``, ``l = 0 … levels−1``, evenly over ``[α, β]`` (Eq. 38)."""
-    return np.linspace(alpha, beta, levels)
 
 
 def data_volume(
@@ -239,10 +211,10 @@ def quantize(x: NDArray, scale: float, limit: int) -> IntArray:
     return np.rint(q, out=q).astype(np.int32)
 
 
-def pairwise_table(delta_sigma: NDArray[np.float64], smoothness: float,
+def pairwise_table(values: NDArray[np.float64], smoothness: float,
                    truncation: float) -> IntArray:
-    """``λ·min((Δσ_a − Δσ_b)², T)`` for every label pair, in ``WEIGHT_ONE`` quanta."""
-    diff = delta_sigma[:, None] - delta_sigma[None, :]
+    """``λ·min((v_a − v_b)², T)`` for every label pair, in ``WEIGHT_ONE`` quanta."""
+    diff = values[:, None] - values[None, :]
     return quantize(smoothness * np.minimum(diff * diff, truncation),
                     ENERGY_SCALE / WEIGHT_ONE, PAIR_MAX)
 
@@ -270,31 +242,18 @@ def neighbour_contrast(image: NDArray) -> float:
     return float(np.median(diffs)) if diffs.size else 0.0
 
 
-def build_model(
-    phi: NDArray[np.float32],
-    delta_sigma: NDArray[np.float64],
-    guide: NDArray,
-    params: MRFParams,
-    noise_sigma: float,
-    contrast: float,
-) -> tuple[LabelModel, NDArray[np.float64]]:
-    """The integer model from the data volume ``Φ`` ``(H, W, L)``; also returns ``d`` in nats.
+def build_model(nats: NDArray, values: NDArray[np.float64], guide: NDArray,
+                params: MRFParams, contrast: float) -> LabelModel:
+    """The integer model of the data volume ``nats`` ``(H, W, L)`` at label ``values``.
 
     The model's ``d`` is shifted by its per-pixel minimum, which changes neither the MAP nor any
-    conditional; the returned nats are not.
+    conditional.
     """
-    nats = np.asarray(phi, np.float32) * np.float32(
-        1.0 / (2.0 * _noise_var(noise_sigma) * params.window_area))
+    nats = np.asarray(nats, np.float32)
     shifted = nats - nats.min(axis=-1, keepdims=True)
     wx, wy = edge_weights(guide, contrast, params.edge_scale)
-    model = LabelModel(delta_sigma, quantize(shifted, ENERGY_SCALE, DATA_MAX),
-                       pairwise_table(delta_sigma, params.smoothness, params.truncation), wx, wy)
-    return model, nats
-
-
-def _noise_var(noise_sigma: float) -> float:
-    """``σ_n²``, floored so that a noiseless render does not divide by zero."""
-    return max(float(noise_sigma), 1e-4) ** 2
+    return LabelModel(values, quantize(shifted, ENERGY_SCALE, DATA_MAX),
+                      pairwise_table(values, params.smoothness, params.truncation), wx, wy)
 
 
 # --- energy --------------------------------------------------------------------------------
@@ -516,7 +475,7 @@ def coarser(model: LabelModel) -> LabelModel:
     for dx in (0, 1):
         part = model.weight_y[1::2, dx::2]
         wy[: part.shape[0], : part.shape[1]] += part[: wy.shape[0]]
-    return LabelModel(model.delta_sigma, (data // count).astype(np.int32), model.pairwise,
+    return LabelModel(model.values, (data // count).astype(np.int32), model.pairwise,
                       (wx >> 2).astype(np.int32), (wy >> 2).astype(np.int32))
 
 
@@ -564,21 +523,16 @@ def solve_coarse_to_fine(
     return results[-1], results
 
 
-# --- after the optimiser: sub-label Δσ, confidence, residual ---------------------------------
+# --- after the optimiser ------------------------------------------------------------------
 
 
-def _at(volume: NDArray, labels: NDArray) -> NDArray:
-    """``volume[y, x, labels[y, x]]``."""
-    return np.take_along_axis(volume, labels.astype(np.intp)[..., None], -1)[..., 0]
+def subpixel_label_value(model: LabelModel, labels: IntArray) -> NDArray[np.float64]:
+    """The label value at the vertex of the parabola through ``E_p`` at ``l* − 1, l*, l* + 1``.
 
-
-def subpixel_delta_sigma(model: LabelModel, labels: IntArray) -> NDArray[np.float64]:
-    """``Δσ`` at the vertex of the parabola through ``E_p`` at ``l* − 1, l*, l* + 1``.
-
-    Kept within half a level of ``Δσ_{l*}``; the end labels stay where they are.
+    Kept within half a level of ``v_{l*}``; the end labels stay where they are.
     """
     levels = model.levels
-    step = (model.delta_sigma[-1] - model.delta_sigma[0]) / (levels - 1)
+    step = (model.values[-1] - model.values[0]) / (levels - 1)
     lab = labels.astype(np.intp)
     around = np.clip(lab[..., None] + np.array([-1, 0, 1]), 0, levels - 1)
     em, e0, ep = np.moveaxis(local_energies(model, labels, around).astype(np.float64), -1, 0)
@@ -586,261 +540,6 @@ def subpixel_delta_sigma(model: LabelModel, labels: IntArray) -> NDArray[np.floa
     inner = (lab > 0) & (lab < levels - 1) & (curv > 0)
     with np.errstate(invalid="ignore", divide="ignore"):
         offset = np.where(inner, np.clip(0.5 * (em - ep) / curv, -0.5, 0.5), 0.0)
-    return model.delta_sigma[lab] + offset * step
+    return model.values[lab] + offset * step
 
 
-def data_quadratic(
-    model: LabelModel,
-    labels: IntArray,
-    nats: NDArray[np.float64],
-    phi_min: NDArray,
-    params: MRFParams,
-    noise_sigma: float,
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """The data term near the MAP as a Gaussian: vertex ``μ`` (px) and precision ``P`` (1/px²).
-
-    A least-squares parabola through ``d`` at the five levels around the MAP label gives the
-    vertex (kept within two levels) and the curvature; ``P`` is the curvature (≥ 0) times the
-    data contrast, over the residual temperature (module docstring).
-    """
-    levels = model.levels
-    step = (model.delta_sigma[-1] - model.delta_sigma[0]) / (levels - 1)
-    centre = np.clip(labels.astype(np.intp), 2, levels - 3) if levels >= 5 else labels
-    ts = (-2, -1, 0, 1, 2) if levels >= 5 else (0,)
-    d = [_at(nats, np.clip(centre + t, 0, levels - 1)) for t in ts]
-    if levels >= 5:
-        b = sum(t * v for t, v in zip(ts, d, strict=True)) / 10.0
-        c = (sum(t * t * v for t, v in zip(ts, d, strict=True)) - 2.0 * sum(d)) / 14.0
-    else:
-        b = c = np.zeros(labels.shape)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        offset = np.where(c > 0, np.clip(-b / (2 * c), -2.0, 2.0), 0.0)
-    mu = model.delta_sigma[centre] + offset * step
-    d_mean = nats.mean(axis=-1)
-    contrast = np.clip((d_mean - _at(nats, labels)) / (d_mean + 0.5 * params.noise_weight),
-                       0.0, 1.0)
-    temp = np.maximum(1.0, np.asarray(phi_min, np.float64)
-                      / (params.window_area * _noise_var(noise_sigma)))
-    return mu, np.maximum(2.0 * c / step**2, 0.0) * contrast / temp
-
-
-def _springs(delta_sigma: NDArray, model: LabelModel,
-             params: MRFParams) -> tuple[NDArray, NDArray]:
-    """Stiffness ``2λ w_pq`` of the edges whose line is off at ``Δσ``, 0 where it is on."""
-    wx = model.weight_x / WEIGHT_ONE
-    wy = model.weight_y / WEIGHT_ONE
-    limit = params.truncation * params.relax_truncation
-    kx = np.where(np.diff(delta_sigma, axis=1) ** 2 < limit, 2.0 * params.smoothness * wx, 0.0)
-    ky = np.where(np.diff(delta_sigma, axis=0) ** 2 < limit, 2.0 * params.smoothness * wy, 0.0)
-    return kx, ky
-
-
-def relax(
-    start: NDArray[np.float64],
-    mu: NDArray[np.float64],
-    precision: NDArray[np.float64],
-    model: LabelModel,
-    params: MRFParams,
-    iterations: int,
-) -> NDArray[np.float64]:
-    """The continuous ``Δσ`` that minimises the Gaussian approximation of the MRF at the MAP:
-    ``Σ_p P_p (x_p − μ_p)²/2 + Σ λ w_pq (x_p − x_q)²`` over edges whose line is off, by Jacobi
-    iterations from ``start``. Removes the terraces of the discrete labels on smooth surfaces
-    and interpolates untextured pixels from their textured neighbours.
-    """
-    f32 = np.float32  # a stencil on the whole image, memory-bound: single precision suffices
-    kx, ky = (k.astype(f32) for k in _springs(start, model, params))
-    prec = np.asarray(precision, f32)
-    denom = prec.copy()
-    denom[:, 1:] += kx
-    denom[:, :-1] += kx
-    denom[1:, :] += ky
-    denom[:-1, :] += ky
-    moves = denom > 0  # elsewhere (no data, no springs) x keeps its start
-    denom[~moves] = 1.0
-    data_pull = prec * np.asarray(mu, f32)
-    x = np.asarray(start, f32).copy()
-    pull = np.empty_like(x)
-    for _ in range(iterations):
-        np.copyto(pull, data_pull)
-        pull[:, 1:] += kx * x[:, :-1]
-        pull[:, :-1] += kx * x[:, 1:]
-        pull[1:, :] += ky * x[:-1, :]
-        pull[:-1, :] += ky * x[1:, :]
-        x = np.where(moves, pull / denom, x)
-    return np.clip(x.astype(np.float64), model.delta_sigma[0], model.delta_sigma[-1])
-
-
-def marginal_precision(
-    precision: NDArray[np.float64],
-    delta_sigma: NDArray[np.float64],
-    model: LabelModel,
-    params: MRFParams,
-    iterations: int,
-) -> NDArray[np.float64]:
-    """Marginal precisions of the field by Gaussian belief propagation (loopy, parallel).
-
-    Pixels are Gaussian variables with the given data ``precision``; an edge whose line is off,
-    ``(Δσ_p − Δσ_q)² < T``, is a spring of stiffness ``k = 2λ w_pq``. The message from ``q`` to
-    ``p`` is ``k·Q/(k + Q)`` with ``Q`` the precision of ``q`` without ``p``'s message; after
-    ``iterations`` rounds the belief is ``P_p + Σ_q m_{q→p}``.
-    """
-    f32 = np.float32  # as in relax: single precision, whole-image stencils
-    h, w = precision.shape
-    kx, ky = (k.astype(f32) for k in _springs(delta_sigma, model, params))
-    prec = np.asarray(precision, f32)
-    tiny = np.finfo(f32).tiny
-    # messages into each pixel from its left, right, upper and lower neighbour
-    left, right, up, down = (np.zeros((h, w), f32) for _ in range(4))
-
-    def send(k: NDArray, q: NDArray) -> NDArray:
-        # q ≥ 0, so k + q = 0 only where k = 0, which sends nothing
-        return k * q / np.maximum(k + q, tiny)
-
-    for _ in range(iterations):
-        belief = prec + left + right + up + down
-        new_left, new_right, new_up, new_down = (np.zeros((h, w), f32) for _ in range(4))
-        new_left[:, 1:] = send(kx, belief[:, :-1] - right[:, :-1])
-        new_right[:, :-1] = send(kx, belief[:, 1:] - left[:, 1:])
-        new_up[1:, :] = send(ky, belief[:-1, :] - down[:-1, :])
-        new_down[:-1, :] = send(ky, belief[1:, :] - up[1:, :])
-        left, right, up, down = new_left, new_right, new_up, new_down
-    return (prec + left + right + up + down).astype(np.float64)
-
-
-def mrf_confidence(
-    belief: NDArray[np.float64],
-    delta_sigma: NDArray[np.float64],
-    model: LabelModel,
-    alpha: float,
-    beta: float,
-    params: MRFParams,
-) -> NDArray[np.float64]:
-    """``c = 1/(1 + var_u/(τU)²)`` from the marginal precision ``belief`` (module docstring)."""
-    step = (model.delta_sigma[-1] - model.delta_sigma[0]) / (model.levels - 1)
-    with np.errstate(divide="ignore"):
-        var = 1.0 / belief + step**2 / 12.0
-    var_u = 4.0 * delta_sigma**2 * var + 2.0 * var**2  # u = Δσ|Δσ|, to second order
-    span = params.precision_scale * (beta * abs(beta) - alpha * abs(alpha))
-    return 1.0 / (1.0 + var_u / span**2)
-
-
-@dataclass(frozen=True)
-class PairField:
-    """One pair's MAP blur field and what comes with it."""
-
-    labels: IntArray
-    delta_sigma: NDArray[np.float64]
-    residual: NDArray[np.float64]
-    confidence: NDArray[np.float64]
-    energy: int
-    sweeps: int
-    energies: tuple[int, ...]
-
-
-def pair_model(
-    levels_i: NDArray[np.float32],
-    levels_j: NDArray[np.float32],
-    frame_i: NDArray[np.float32],
-    frame_j: NDArray[np.float32],
-    interval: tuple[float, float],
-    bank: BlurBank,
-    params: MRFParams,
-    noise_sigma: float,
-    contrast: float,
-) -> tuple[LabelModel, NDArray[np.float64], SideMoments, SideMoments]:
-    """The model of pair ``(i, j)``: frame ``i``'s bank serves ``Δσ < 0``, ``j``'s ``Δσ > 0``."""
-    neg = side_moments(levels_i, frame_j, params.window_radius)
-    pos = side_moments(levels_j, frame_i, params.window_radius)
-    ds = label_values(*interval, params.levels)
-    phi = data_volume(ds, neg, pos, bank)
-    model, nats = build_model(phi, ds, 0.5 * (frame_i + frame_j), params, noise_sigma, contrast)
-    return model, nats, neg, pos
-
-
-def solve_pair(
-    model: LabelModel,
-    nats: NDArray[np.float64],
-    neg: SideMoments,
-    pos: SideMoments,
-    interval: tuple[float, float],
-    bank: BlurBank,
-    params: MRFParams,
-    noise_sigma: float,
-    solver: Solver = solve,
-    origin: tuple[int, int] = (0, 0),
-    trace: bool = False,
-) -> PairField:
-    """Optimise one pair's model and derive ``Δσ``, residual and confidence from the MAP."""
-    result, _ = solve_coarse_to_fine(model, params.schedule(), params.scales, solver,
-                                     origin, trace, params.schedule(refine=True))
-    labels = result.labels
-    start = subpixel_delta_sigma(model, labels)
-    phi_map = np.maximum(data_term(start, neg, pos, bank), 0.0)
-    mu, prec = data_quadratic(model, labels, nats, phi_map, params, noise_sigma)
-    delta = relax(start, mu, prec, model, params, params.relax)
-    belief = marginal_precision(prec, start, model, params, params.relax)
-    conf = mrf_confidence(belief, delta, model, *interval, params)
-    phi = np.maximum(data_term(delta, neg, pos, bank), 0.0)
-    return PairField(labels, delta, phi / params.window_area, conf, energy(model, labels),
-                     result.sweeps, result.energies)
-
-
-def mrf_stack(
-    frames: NDArray,
-    pairs: Sequence[tuple[int, int]],
-    intervals: Sequence[tuple[float, float]],
-    bank: BlurBank,
-    params: MRFParams,
-    noise_sigma: float,
-    contrast: float,
-    solver: Solver = solve,
-    origin: tuple[int, int] = (0, 0),
-    workers: int = 1,
-) -> StackSearch:
-    """The MRF blur field of every pair of a stack ``(N, H, W)``; outputs as the geometric search.
-
-    With ``workers = 1`` each frame is blurred once, up to the deepest level any of its pairs
-    needs, and pairs run in order. With more, ``workers`` pairs run at once in threads (NumPy
-    and OpenCV release the GIL), each blurring its own two frames: a frame shared by two pairs
-    is blurred twice, and ``workers`` pairs' models are in memory at once. The results are the
-    same either way.
-    """
-    frames = np.asarray(frames, dtype=np.float32)
-    need = _levels_needed(pairs, intervals, bank)
-    last_use = {f: max(p for p, pr in enumerate(pairs) if f in pr) for f in need}
-    cache: dict[int, NDArray[np.float32]] = {}
-
-    def levels(f: int) -> NDArray[np.float32]:
-        if f in cache:
-            return cache[f]
-        lev = blur_levels(frames[f], bank, need[f], method="opencv")
-        if workers == 1:
-            cache[f] = lev
-        return lev
-
-    def pair_field(p: int) -> PairField:
-        (i, j), interval = pairs[p], intervals[p]
-        model, nats, neg, pos = pair_model(levels(i), levels(j), frames[i], frames[j], interval,
-                                           bank, params, noise_sigma, contrast)
-        field = solve_pair(model, nats, neg, pos, interval, bank, params, noise_sigma, solver,
-                           origin)
-        for f in [f for f, last in last_use.items() if last == p]:
-            cache.pop(f, None)
-        return field
-
-    out = [np.empty((len(pairs),) + frames.shape[1:], np.float32) for _ in range(3)]
-
-    def keep(p: int, field: PairField) -> None:
-        out[0][p], out[1][p], out[2][p] = field.delta_sigma, field.residual, field.confidence
-
-    if workers > 1 and len(pairs) > 1:
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(min(workers, len(pairs))) as pool:
-            for p, field in enumerate(pool.map(pair_field, range(len(pairs)))):
-                keep(p, field)
-    else:
-        for p in range(len(pairs)):
-            keep(p, pair_field(p))
-    return StackSearch(*out)
