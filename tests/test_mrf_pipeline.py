@@ -117,20 +117,23 @@ def test_mrf_tiles_with_the_default_halo_stay_close_to_the_whole_image(tmp_path)
     assert open_store(tiled).attrs["dfd"]["arrays"]["depth"]["parameters"]["exact_halo"] > 24
 
 
-def test_bench_mrf_writes_results_tables_and_the_energy_plot(tmp_path):
+def test_bench_mrf_writes_results_tables_and_the_plots(tmp_path):
     from benchmarks.mrf import bench_mrf
 
     out = tmp_path / "bench"
     result = bench_mrf(out, tmp_path / "data", scenes=("staircase",), textures=("gravel",),
-                       backends=("numpy",), size=(72, 56), frames=6)
+                       energy_backend="numpy", backends=("numpy",), size=(72, 56), frames=6)
     row = result["methods"][0]
     assert {"geometric", "mrf_icm", "mrf_sa"} <= set(row)
     assert row["mrf_icm"]["time_ratio"] > 0 and "steps" in row["mrf_icm"]
+    assert 0 < row["mrf_icm"]["equal_coverage"]["fraction"] <= 1
     runs = result["energy"]["runs"]
-    assert set(runs) == {"ICM", "SA", "ICM, coarse to fine", "SA, coarse to fine"}
+    assert set(runs) == {"ICM", "SA", "ICM, coarse to fine", "SA, coarse to fine",
+                         "SA, coarse to fine, converge"}
     trace = runs["ICM"]["finest_trace_nats"]
     assert all(b <= a for a, b in zip(trace, trace[1:], strict=False))
-    assert (out / "mrf_energy.png").stat().st_size > 10000
+    for plot in ("mrf_energy.png", "mrf_sparsification.png"):
+        assert (out / plot).stat().st_size > 10000
     text = (out / "MRF.md").read_text()
     assert "| staircase | gravel |" in text and "coarse to fine" in text
     assert json.loads((out / "mrf.json").read_text())["backends"][0]["method"] == "geometric"

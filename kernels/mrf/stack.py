@@ -54,6 +54,7 @@ from kernels.mrf.confidence import (
 )
 from kernels.mrf.reference import (
     WEIGHT_ONE,
+    LabelModel,
     MRFParams,
     Solver,
     build_model,
@@ -276,6 +277,18 @@ class MRFDepth:
     sweeps: int
 
 
+def stack_model(data: StackData, params: MRFParams,
+                contrast: float) -> tuple[LabelModel, FloatArray]:
+    """Step 1: the integer model of the stack over ``levels`` depth labels (% of the range), and
+    the data volume in nats ``(H, W, L)`` before the misfit scaling."""
+    values = np.linspace(0.0, 100.0, params.levels)
+    nats = data.volume(values, params.window_radius)
+    misfit = np.maximum(1.0, nats.min(axis=-1) / len(data.pairs)).astype(np.float32)
+    model = build_model(nats / misfit[..., None], values, data.frames.mean(axis=0), params,
+                        contrast)
+    return model, nats
+
+
 def mrf_depth(
     frames: NDArray,
     pairs: Sequence[tuple[int, int]],
@@ -293,11 +306,8 @@ def mrf_depth(
     """Steps 1-5 of the module docstring for a stack ``(N, H, W)``; ``origin``: the image
     position of the block, for the checkerboard colours and random numbers of the whole image."""
     data = StackData(frames, pairs, intervals, sweep, depth_range, bank, noise_sigma, workers)
-    values = np.linspace(0.0, 100.0, params.levels)
-    nats = data.volume(values, params.window_radius)
-    misfit = np.maximum(1.0, nats.min(axis=-1) / len(data.pairs)).astype(np.float32)
-    model = build_model(nats / misfit[..., None], values, data.frames.mean(axis=0), params,
-                        contrast)
+    model, nats = stack_model(data, params, contrast)
+    values = model.values
     result, _ = solve_coarse_to_fine(model, params.schedule(), params.scales, solver, origin,
                                      refine=params.schedule(refine=True))
     x = subpixel_label_value(model, result.labels)
