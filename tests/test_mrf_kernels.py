@@ -33,7 +33,7 @@ CASES = [  # (h, w, levels, seed): sizes that are not multiples of anything
 def test_icm_labels_are_identical(fast_solve, h, w, levels, seed, origin):
     model = random_model(h, max(w, 2), levels, seed)
     if w == 1:  # a one-column model
-        model = mrf.LabelModel(model.delta_sigma, model.data[:, :1].copy(), model.pairwise,
+        model = mrf.LabelModel(model.values, model.data[:, :1].copy(), model.pairwise,
                                model.weight_x[:, :0].copy(), model.weight_y[:, :1].copy())
     start = mrf.winner_take_all(model)
     ref = mrf.solve(model, start, Schedule((), 40), origin, trace=True)
