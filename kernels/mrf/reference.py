@@ -83,12 +83,12 @@ class MRFParams:
     t_start: float = 2.0  # SA: T_0 in nats
     t_end: float = 0.05  # SA: T_{n−1} in nats
     t_refine: float = 0.1  # SA: T_0 on the pyramid levels below the coarsest
-    converge: float = 0.0  # SA: end annealing when a sweep gains less (nats per pixel); 0: off
+    converge: float = 1e-3  # SA: end annealing when a sweep gains less (nats per pixel); 0: off
     seed: int = 0
     scales: int = 4  # pyramid levels, coarse to fine (1: the full-resolution grid only)
     relax_truncation: float = 1.0  # refinement: lines where the MAP jumps by > √(this × T)
     membrane: float = 0.002  # refinement: λ₁, nats per (% of range)² between neighbours
-    curvature: float = 3.0  # refinement: λ₂, nats per (% of range)² of second difference
+    curvature: float = 10.0  # refinement: λ₂, nats per (% of range)² of second difference
     gauss_newton: int = 3  # refinement: outer Gauss-Newton steps
     relax: int = 100  # refinement: Chebyshev iterations per Gauss-Newton step
     evidence_scale: float = 3.0  # confidence: the evidence window's scale ℓ (px)
