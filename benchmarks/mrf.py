@@ -26,6 +26,7 @@ whatever machine runs it; the results record the machine and its load.
 from __future__ import annotations
 
 import json
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -103,7 +104,7 @@ def compare_methods(
                     backend, "mrf", {**(mrf_overrides or {}), "optimizer": opt}))
             rows.append(row)
             if progress:
-                print(_summary_line(row), flush=True)
+                print(_summary_line(row), file=sys.stderr, flush=True)
     return rows
 
 
