@@ -1,16 +1,20 @@
 """Sparsification curves: how well a method's confidence ranks its own errors.
 
 Keep the pixels a method is most confident about, a growing fraction ``f`` of all pixels with
-a ground truth, and measure the RMS over them. A confidence that ranks errors well gives a
-curve that starts low and rises only as uncertain pixels come in; one that ranks them badly
-is flat. A curve ends at the method's valid fraction: beyond it the method gives no depth. The
-*oracle* curve keeps pixels in order of their true error, the best any confidence could do
-with the same estimates.
+a ground truth, and measure the RMS (Eq. 39) over them. A confidence that ranks errors well
+gives a curve that starts low and rises only as uncertain pixels come in; one that ranks them
+badly is flat. A curve ends at the method's valid fraction: pixels without a depth (NaN) rank
+last whatever their confidence says, and beyond it the method gives no depth. The *oracle*
+curve keeps pixels in order of their true error, the best any confidence could do with the
+same estimates.
 
-Any method's ``depth`` and ``confidence`` arrays serve: :func:`sparsification` takes arrays,
-:func:`pooled` the pixels of several scenes as one set (a group's curve, which reaches the
-group's valid fraction), :func:`arrays_of_store` reads a store after ``dfd depth``, and
-:func:`plot_curves` draws several curves.
+Two methods compare fairly **at equal coverage**: :func:`at_equal_coverage` takes both curves
+at the smaller of their two valid fractions, so neither gains by keeping fewer pixels.
+
+Any method's ``depth`` and ``confidence`` serve: :func:`sparsification_curve` gives the exact
+:class:`Curve` of one map, :func:`sparsification` its samples at ``FRACTIONS`` (JSON-ready),
+:func:`pooled` the pixels of several scenes as one set (a group's curve), :func:`arrays_of_store`
+reads a store after ``dfd depth``, and :func:`plot_curves` draws sampled curves.
 
     python -m benchmarks.sparsification --out benchmarks/sparsification.png \\
         benchmarks/results/accuracy_geometric.json benchmarks/results/accuracy_dff.json
@@ -20,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,36 +36,61 @@ FRACTIONS = np.round(np.concatenate([[0.0025, 0.005, 0.01, 0.02, 0.03, 0.04],
                                      np.linspace(0.05, 1.0, 20)]), 4)
 
 
+@dataclass(frozen=True)
+class Curve:
+    """One depth map's errors (depth − truth) over its truth pixels, most confident first
+    (``by_confidence``) and smallest first (``by_error``, the oracle); NaN depths last in
+    both."""
+
+    by_confidence: NDArray[np.float64]
+    by_error: NDArray[np.float64]
+
+    @property
+    def valid_fraction(self) -> float:
+        return float(np.mean(np.isfinite(self.by_confidence))) if self.by_confidence.size else 0.0
+
+    def at(self, fraction: float, oracle: bool = False) -> float | None:
+        """RMS of the most confident ``fraction`` of the truth pixels (``oracle``: of the
+        smallest errors); ``None`` below one pixel or past the valid fraction."""
+        errors = self.by_error if oracle else self.by_confidence
+        k = int(round(float(fraction) * len(errors)))
+        top = errors[:k]
+        return float(np.sqrt(np.mean(top**2))) if k and np.all(np.isfinite(top)) else None
+
+    def sampled(self, fractions: NDArray = FRACTIONS) -> dict[str, Any]:
+        """``fractions``, ``rms``, ``oracle`` (``None`` where the curve does not reach) and
+        ``valid_fraction``: the form :func:`plot_curves` and the JSON results take."""
+        return {"fractions": [float(f) for f in fractions],
+                "rms": [self.at(f) for f in fractions],
+                "oracle": [self.at(f, oracle=True) for f in fractions],
+                "valid_fraction": self.valid_fraction}
+
+
+def sparsification_curve(depth: NDArray, confidence: NDArray, truth: NDArray) -> Curve:
+    """The curve of one depth map. Pixels where ``truth`` is NaN are left out; ties in
+    confidence keep the pixel order (a stable sort), so a method whose confidence is constant
+    gets its plain RMS at every fraction."""
+    depth, truth = np.asarray(depth, np.float64), np.asarray(truth, np.float64)
+    known = np.isfinite(truth)
+    errors = (depth - truth)[known]
+    finite = np.isfinite(errors)
+    conf = np.nan_to_num(np.asarray(confidence, np.float64)[known], nan=-np.inf)
+    conf = np.where(finite, conf, -np.inf)
+    by_conf = errors[np.argsort(-conf, kind="stable")]
+    by_error = errors[np.argsort(np.where(finite, np.abs(errors), np.inf), kind="stable")]
+    return Curve(by_conf, by_error)
+
+
 def sparsification(depth: NDArray, confidence: NDArray, truth: NDArray,
                    fractions: NDArray = FRACTIONS) -> dict[str, Any]:
-    """RMS of the most confident ``f`` of the truth pixels, for each ``f`` in ``fractions``.
+    """:func:`sparsification_curve` sampled at ``fractions`` (:meth:`Curve.sampled`)."""
+    return sparsification_curve(depth, confidence, truth).sampled(fractions)
 
-    Pixels without a depth (NaN) are never kept, so the curve stops at the valid fraction
-    (``None`` beyond it). Ties in confidence keep the pixel order (a stable sort), so a method
-    whose confidence is constant gets its plain RMS at every fraction.
-    Returns ``fractions``, ``rms``, ``oracle`` (ordered by the true error) and
-    ``valid_fraction``.
-    """
-    depth, truth = np.asarray(depth, np.float64), np.asarray(truth, np.float64)
-    conf = np.asarray(confidence, np.float64)
-    has_truth = np.isfinite(truth)
-    n_truth = int(has_truth.sum())
-    keep = has_truth & np.isfinite(depth)
-    err2 = ((depth - truth)[keep]) ** 2
-    order = np.argsort(-np.nan_to_num(conf[keep], nan=-np.inf), kind="stable")
-    by_conf = np.cumsum(err2[order])
-    by_error = np.cumsum(np.sort(err2))
-    rms, oracle = [], []
-    for f in fractions:
-        k = int(round(float(f) * n_truth))
-        if k < 1 or k > err2.size:
-            rms.append(None)
-            oracle.append(None)
-            continue
-        rms.append(float(np.sqrt(by_conf[k - 1] / k)))
-        oracle.append(float(np.sqrt(by_error[k - 1] / k)))
-    return {"fractions": [float(f) for f in fractions], "rms": rms, "oracle": oracle,
-            "valid_fraction": err2.size / max(n_truth, 1)}
+
+def at_equal_coverage(a: Curve, b: Curve) -> tuple[float, float | None, float | None]:
+    """``(f, rms_a, rms_b)`` at ``f``, the smaller of the two valid fractions."""
+    f = min(a.valid_fraction, b.valid_fraction)
+    return f, a.at(f), b.at(f)
 
 
 Scene = tuple[NDArray, NDArray, NDArray]
@@ -85,20 +115,23 @@ def pooled(scenes: list[Scene], fractions: NDArray = FRACTIONS) -> dict[str, Any
 
 def plot_curves(panels: dict[str, dict[str, dict[str, Any]]], out: str | Path,
                 ylabel: str, title: str = "") -> Path:
-    """One panel per scene group, one line per method (solid) with its oracle (dotted).
+    """One panel per scene group or stack (up to four in a row), one line per method (solid)
+    with its oracle (dotted).
 
     ``panels`` maps a panel title to ``{method label: curve}``; a curve holds ``fractions``,
-    ``rms`` and ``oracle`` as from :func:`sparsification` (``None`` where it does not reach).
+    ``rms`` and ``oracle`` as from :meth:`Curve.sampled` (``None`` where it does not reach).
+    Written through a temporary file, so ``out`` is the old plot or the new one.
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    n = len(panels)
-    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.6), squeeze=False, sharey=False)
+    cols = min(4, len(panels))
+    rows = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.4 * rows), squeeze=False)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for ax, (name, curves) in zip(axes[0], panels.items(), strict=True):
+    for ax, (name, curves) in zip(axes.ravel(), panels.items(), strict=False):
         for i, (label, c) in enumerate(curves.items()):
             f = np.array(c["fractions"], float)
             for key, style in (("rms", "-"), ("oracle", ":")):
@@ -109,20 +142,24 @@ def plot_curves(panels: dict[str, dict[str, dict[str, Any]]], out: str | Path,
                      for f, v in zip(c["fractions"], c["rms"], strict=True) if v is not None),
                     default=1.0)
         ax.set_title(name, fontsize=10)
-        ax.set_xlabel("fraction of pixels kept (most confident first)")
         ax.set_xlim(0, min(1.0, 1.1 * reach))
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
-    axes[0][0].set_ylabel(ylabel)
-    axes[0][-1].legend(fontsize=8, loc="upper left")
+        ax.legend(fontsize=7, loc="upper left")
+    for ax in axes.ravel()[len(panels):]:
+        ax.axis("off")
+    fig.supxlabel("fraction of pixels kept (most confident first)", fontsize=9)
+    fig.supylabel(ylabel, fontsize=9)
     if title:
         fig.suptitle(title, fontsize=10)
     fig.text(0.99, 0.01, "dotted: the oracle (pixels in order of their true error)",
              ha="right", fontsize=7, color="0.4")
     fig.tight_layout()
     out = Path(out)
-    fig.savefig(out, dpi=110)
+    tmp = out.with_name(out.name + ".partial.png")
+    fig.savefig(tmp, dpi=110)
     plt.close(fig)
+    tmp.replace(out)
     return out
 
 

@@ -88,10 +88,11 @@ def test_mrf_tiles_with_the_exact_halo_equal_the_whole_image(tmp_path):
         run_depth(tiled, config, quiet=True)
         a, b = zarr.open_group(whole, mode="r"), zarr.open_group(tiled, mode="r")
         assert not b.attrs["dfd"]["arrays"]["depth"]["parameters"]["whole_image"]
-        # the relaxation and the confidence's belief propagation run in float32, which turns
-        # float64-level differences between tile and whole image into ~1e-5 relative ones;
-        # a label step (1/12 of the interval here) is far larger
-        for name in ("pairs/delta_sigma", "pairs/confidence", "depth", "aif"):
+        # the labels are integers and equal; the refinement (float32 Chebyshev stencils) and the
+        # confidence's window (recursive filters from the block's edge, so weights of e^-20 and
+        # less differ) turn float64-level differences between tile and whole image into
+        # ~1e-5 relative ones at most; a label step (1/12 of the range here) is far larger
+        for name in ("pairs/delta_sigma", "pairs/residual", "depth", "confidence", "aif"):
             np.testing.assert_allclose(b[name][...], a[name][...], rtol=2e-5, atol=1e-6,
                                        equal_nan=True, err_msg=f"{optimizer} {name}")
 
@@ -116,20 +117,23 @@ def test_mrf_tiles_with_the_default_halo_stay_close_to_the_whole_image(tmp_path)
     assert open_store(tiled).attrs["dfd"]["arrays"]["depth"]["parameters"]["exact_halo"] > 24
 
 
-def test_bench_mrf_writes_results_tables_and_the_energy_plot(tmp_path):
+def test_bench_mrf_writes_results_tables_and_the_plots(tmp_path):
     from benchmarks.mrf import bench_mrf
 
     out = tmp_path / "bench"
     result = bench_mrf(out, tmp_path / "data", scenes=("staircase",), textures=("gravel",),
-                       backends=("numpy",), size=(72, 56), frames=6)
+                       energy_backend="numpy", backends=("numpy",), size=(72, 56), frames=6)
     row = result["methods"][0]
     assert {"geometric", "mrf_icm", "mrf_sa"} <= set(row)
     assert row["mrf_icm"]["time_ratio"] > 0 and "steps" in row["mrf_icm"]
+    assert 0 < row["mrf_icm"]["equal_coverage"]["fraction"] <= 1
     runs = result["energy"]["runs"]
-    assert set(runs) == {"ICM", "SA", "ICM, coarse to fine", "SA, coarse to fine"}
+    assert set(runs) == {"ICM", "SA", "ICM, coarse to fine", "SA, coarse to fine",
+                         "SA, coarse to fine, converge"}
     trace = runs["ICM"]["finest_trace_nats"]
     assert all(b <= a for a, b in zip(trace, trace[1:], strict=False))
-    assert (out / "mrf_energy.png").stat().st_size > 10000
+    for plot in ("mrf_energy.png", "mrf_sparsification.png"):
+        assert (out / plot).stat().st_size > 10000
     text = (out / "MRF.md").read_text()
     assert "| staircase | gravel |" in text and "coarse to fine" in text
     assert json.loads((out / "mrf.json").read_text())["backends"][0]["method"] == "geometric"
