@@ -44,7 +44,7 @@ from pipeline.stages.evaluate import depth_metrics
 from pipeline.store.layout import open_store
 
 SCENES = ("gradient", "staircase", "dome", "waves")
-TEXTURES = ("gravel", "brick", "retina", "moon")
+TEXTURES = ("gravel", "grass", "brick", "retina", "moon", "immunohistochemistry")
 CONVERGE = 1e-3  # nats per pixel: the annealing stop the energy benchmark also runs
 PAPER_TABLE_1 = {"geometric": {"rms": 3.3318, "seconds": 53.93},
                  "mrf": {"rms": 5.0129, "seconds": 197.49}}

@@ -38,8 +38,9 @@ from pipeline.cli.options import cli_config, config_options
 @click.option("--mrf-optimizer", type=click.Choice(["icm", "sa"]), default=None,
               help="MRF: icm (fast) or sa (simulated annealing).")
 @click.option("--lambda", "smoothness", type=float, default=None,
-              help="MRF: prior weight λ (nats per px² of Δσ difference).")
-@click.option("--levels", type=int, default=None, help="MRF: number of Δσ labels.")
+              help="MRF: prior weight λ (nats per (% of the working range)² of depth "
+                   "difference).")
+@click.option("--levels", type=int, default=None, help="MRF: number of depth labels.")
 @click.option("--iterations", type=int, default=None,
               help="MRF: sweeps per pyramid level (ICM at most; SA annealing).")
 @config_options("geometric.window_radius=4")
