@@ -42,6 +42,7 @@ from kernels.geometric.reference import (
     GeometricParams,
     PairFields,
     StackSearch,
+    check_depth_stack,
 )
 from kernels.optics import PairDepthMap
 from kernels.runtime import BackendUnavailable, opencl_context, opencl_program
@@ -144,10 +145,7 @@ def depth_stack(
     """:func:`kernels.geometric.reference.depth_stack` on an OpenCL device: the search, the
     window selection, Eq. 29 and the fusion all run in kernels (no pass over the stack on
     the host). ``uint8``, ``uint16`` and ``float32`` frames are read as they are."""
-    if len(depth_maps) != len(pairs):
-        raise ValueError(f"{len(depth_maps)} depth maps for {len(pairs)} pairs")
-    if not bins >= 1:
-        raise ValueError(f"bins must be >= 1, got {bins}")
+    check_depth_stack(pairs, depth_maps, bins)
     fusion = _Fusion(tuple(m.as_row() for m in depth_maps), tuple(sorted(depth_range)),
                      int(bins), float(min_confidence))
     return _run(frames, scale, pairs, intervals, bank, params, noise_sigma, fusion,

@@ -389,6 +389,15 @@ class DepthStack:
     pairs: PairFields | None = None
 
 
+def check_depth_stack(pairs: Sequence[tuple[int, int]], depth_maps: Sequence[PairDepthMap],
+                      bins: int) -> None:
+    """The arguments of :func:`depth_stack` that every backend checks before it starts."""
+    if len(depth_maps) != len(pairs):
+        raise ValueError(f"{len(depth_maps)} depth maps for {len(pairs)} pairs")
+    if not bins >= 1:
+        raise ValueError(f"bins must be >= 1, got {bins}")
+
+
 def depth_stack(
     frames: NDArray,
     pairs: Sequence[tuple[int, int]],
@@ -411,8 +420,7 @@ def depth_stack(
     :func:`kernels.fusion.fuse_pair_depths`; the fast backends run it in their kernels.
     ``frames`` are taken times ``scale`` (``1/65535`` for uint16 frames, say).
     """
-    if len(depth_maps) != len(pairs):
-        raise ValueError(f"{len(depth_maps)} depth maps for {len(pairs)} pairs")
+    check_depth_stack(pairs, depth_maps, bins)
     frames = np.asarray(frames).astype(np.float32) * np.float32(scale)
     found = search_stack(frames, pairs, intervals, bank, params, noise_sigma)
     depths = np.empty_like(found.delta_sigma)

@@ -40,6 +40,7 @@ from kernels.geometric.reference import (
     GeometricParams,
     PairFields,
     StackSearch,
+    check_depth_stack,
 )
 from kernels.optics import PairDepthMap
 from kernels.runtime import BackendUnavailable, start_taichi, taichi_info, taichi_lock
@@ -405,10 +406,7 @@ def depth_stack(
 ) -> DepthStack:
     """:func:`kernels.geometric.reference.depth_stack` with Taichi: search, window selection,
     Eq. 29 and fusion in Taichi kernels."""
-    if len(depth_maps) != len(pairs):
-        raise ValueError(f"{len(depth_maps)} depth maps for {len(pairs)} pairs")
-    if not bins >= 1:
-        raise ValueError(f"bins must be >= 1, got {bins}")
+    check_depth_stack(pairs, depth_maps, bins)
     fusion = (np.array([m.as_row() for m in depth_maps], np.float32).reshape(-1, 4),
               tuple(sorted(depth_range)), int(bins), float(min_confidence))
     return _run(np.asarray(frames), scale, pairs, intervals, bank, params, noise_sigma,
