@@ -25,8 +25,23 @@ value (depth in mm, the default) or a larger one (disparity, the thesis's grey l
 per-pixel confidence and how sharp each group's frames are *at that pixel*. The in-focus
 evidence of group ``g`` is its frames' windowed focus measure (:mod:`kernels.focus`), the largest
 over its frames, divided by the largest over all groups: 1 for the sharpest group at a pixel.
-The weight is ``w_g = c_g · e_g^p``; the group of largest weight proposes the depth, and every
-group within ``agreement`` (relative) of it contributes its depth in proportion to its weight.
+Where the groups' depths of field are known, a group whose own estimate lies outside its depth
+of field is discounted by the blur it would have there: the circle of confusion is linear in
+inverse depth, ``c ∝ |1/Z − 1/s|``, so with ``u`` the inverse depth, ``u_c`` the middle of the
+DOF in ``u`` and ``h`` its half-width, the *DOF membership* is ``m = min(1, (h/|u − u_c|)^q)``
+(the CoC limit over the CoC at ``Z``, to the power ``q``). The weight is
+``w_g = c_g · e_g^p · m_g``.
+
+Which group proposes the depth (``pick``): ``"farthest"`` (the default) takes, among the
+*plausible* groups (weight at least ``candidate_share`` of the largest), the one that puts the
+pixel farthest away. The gross errors of stereo at depth edges are one-sided: window matching and
+smoothing carry a foreground's disparity onto the background beside it, and a defocused
+foreground's blur spreads its image over the background in a group focused behind it (its
+stereo then matches the foreground there, however sharp the background texture is). A wrong
+group is therefore nearly always *nearer* than the truth where the groups disagree; DFEET's
+"front wins" picks exactly these. ``"weight"`` takes the group of largest weight. Every group
+within ``agreement`` (relative, in inverse depth) of the proposal contributes to it in
+proportion to its weight, averaged in inverse depth (where stereo's errors are symmetric).
 Pixels with no weight are voids, filled by the median as in DFEET, and a final 5×5 median
 (DERS's step f, wider) removes isolated picks of the wrong group.
 """
@@ -45,6 +60,7 @@ from kernels.focus import MEASURES, focus_measure
 
 FloatArray = NDArray[np.float32]
 NEARER = ("smaller", "larger")
+PICKS = ("farthest", "weight")
 
 
 @dataclass(frozen=True)
@@ -81,11 +97,16 @@ class DfeetParams:
 
 @dataclass(frozen=True)
 class ConfidenceFusionParams:
-    """The confidence fusion's parameters (defaults chosen on a tuning scene, DOF_FUSION.md)."""
+    """The confidence fusion's parameters. ``focus_sigma`` and ``focus_measure`` were chosen on a
+    tuning scene; ``focus_power``, ``dof_power``, ``pick`` and ``candidate_share`` on rendered
+    deep scenes of seeds 5-8 (not the benchmark's seeds 0-2; DOF_FUSION.md)."""
 
     focus_measure: str = "variance"
     focus_sigma: float = 4.0  # px: about 1/150 of the image width (chosen at 640 × 480)
-    focus_power: float = 8.0
+    focus_power: float = 2.0
+    dof_power: float = 2.0
+    pick: str = "farthest"
+    candidate_share: float = 0.01
     agreement: float = 0.1
     void_window: int = 5
     median: int = 5
@@ -94,8 +115,14 @@ class ConfidenceFusionParams:
     def __post_init__(self) -> None:
         if self.focus_measure not in MEASURES:
             raise ValueError(f"focus_measure must be one of {', '.join(MEASURES)}")
-        if not (self.focus_sigma > 0 and self.focus_power >= 0 and self.agreement >= 0):
-            raise ValueError("focus_sigma must be > 0, focus_power and agreement >= 0")
+        if not (self.focus_sigma > 0 and self.focus_power >= 0 and self.agreement >= 0
+                and self.dof_power >= 0):
+            raise ValueError("focus_sigma must be > 0, focus_power, dof_power and agreement "
+                             ">= 0")
+        if self.pick not in PICKS:
+            raise ValueError(f"pick must be one of {', '.join(PICKS)}, got {self.pick!r}")
+        if not 0 <= self.candidate_share <= 1:
+            raise ValueError(f"candidate_share must be in [0, 1], got {self.candidate_share}")
         if self.void_window < 3 or self.void_window % 2 == 0:
             raise ValueError(f"void_window must be odd and >= 3, got {self.void_window}")
         if self.median not in (0, 3, 5):
@@ -303,14 +330,47 @@ def focus_evidence(frames: Sequence[NDArray], measure: str, sigma: float) -> Flo
         return np.where(top > 0, f / top, 0.0).astype(np.float32)
 
 
+def inverse_depth(maps: NDArray, nearer: str) -> NDArray[np.float64]:
+    """Maps in a unit linear in inverse depth: ``1/Z`` for distances (``nearer="smaller"``),
+    the values themselves for disparities and the like (``"larger"``); larger is nearer."""
+    a = np.asarray(maps, np.float64)
+    if nearer == "larger":
+        return a
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return 1.0 / a
+
+
+def dof_membership(maps: NDArray, dof: Sequence[tuple[float, float]], power: float,
+                   nearer: str) -> FloatArray:
+    """``(G, H, W)``: ``min(1, (h/|u − u_c|)^power)`` for each group's own estimate (module
+    docstring), 1 inside the group's depth of field ``(near, far)`` (in the maps' unit), 0 where
+    the map is NaN."""
+    u = inverse_depth(maps, nearer)
+    out = np.zeros(u.shape, np.float32)
+    for g, (near, far) in enumerate(dof):
+        a, b = inverse_depth(np.array([near, far], np.float64), nearer)
+        centre, half = 0.5 * (a + b), 0.5 * abs(a - b)
+        if not half > 0:
+            raise ValueError(f"group {g}: depth of field ({near}, {far}) is empty")
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = half / np.abs(u[g] - centre)
+            m = np.where(ratio >= 1, 1.0, ratio**power)
+        out[g] = np.where(np.isfinite(u[g]), m, 0.0)
+    return out
+
+
 def fuse_by_confidence(depths: NDArray, confidences: NDArray, frames: Sequence[NDArray],
                        params: ConfidenceFusionParams,
-                       shifts: Sequence[tuple[float, float]] | None = None) -> FusedDepth:
-    """The confidence fusion of the module docstring on ``G`` maps ``(G, H, W)``."""
+                       shifts: Sequence[tuple[float, float]] | None = None,
+                       dof: Sequence[tuple[float, float]] | None = None) -> FusedDepth:
+    """The confidence fusion of the module docstring on ``G`` maps ``(G, H, W)``; ``dof``, when
+    known, is each group's depth of field ``(near, far)`` in the maps' unit."""
     g, h, w = _check_groups(depths, frames)
     conf = np.asarray(confidences, np.float32)
     if conf.shape != (g, h, w):
         raise ValueError(f"confidences must be {(g, h, w)}, got {conf.shape}")
+    if dof is not None and len(dof) != g:
+        raise ValueError(f"{g} depth maps but {len(dof)} depths of field")
     maps, moved = correct_deviation(depths, frames, shifts)
     if shifts is not None:
         conf = np.stack([np.nan_to_num(shift_map(c, s, nearest=True)) for c, s in zip(
@@ -318,19 +378,29 @@ def fuse_by_confidence(depths: NDArray, confidences: NDArray, frames: Sequence[N
     evidence = focus_evidence(moved, params.focus_measure, params.focus_sigma)
     weight = np.where(np.isfinite(maps), np.clip(conf, 0, 1) * evidence**params.focus_power,
                       0.0)
-    lead = np.argmax(weight, axis=0)
-    proposal = np.take_along_axis(maps, lead[None], 0)[0]
+    if dof is not None and params.dof_power > 0:
+        weight = weight * dof_membership(maps, dof, params.dof_power, params.nearer)
+    u = inverse_depth(maps, params.nearer)
+    if params.pick == "farthest":
+        plausible = (weight > 0) & (weight >= params.candidate_share
+                                    * weight.max(axis=0, keepdims=True))
+        lead = np.argmin(np.where(plausible, u, np.inf), axis=0)
+    else:
+        lead = np.argmax(weight, axis=0)
+    proposal = np.take_along_axis(u, lead[None], 0)[0]
     with np.errstate(invalid="ignore"):
-        agree = np.isfinite(maps) & (np.abs(maps - proposal[None])
-                                     <= params.agreement * np.abs(proposal[None]))
+        agree = np.isfinite(u) & (np.abs(u - proposal[None])
+                                  <= params.agreement * np.abs(proposal[None]))
     w_agree = np.where(agree, weight, 0.0)
     total = w_agree.sum(axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
-        value = (w_agree * np.nan_to_num(maps)).sum(axis=0) / total
+        u_mean = (w_agree * np.where(agree, u, 0.0)).sum(axis=0) / total
+        value = u_mean if params.nearer == "larger" else 1.0 / u_mean
         share = total / weight.sum(axis=0)
     has = total > 0
     lead_conf = np.take_along_axis(conf, lead[None], 0)[0]
-    fused = _combine(np.where(has, value, np.nan), np.where(has, share * lead_conf, np.nan),
+    fused = _combine(np.where(has, value, np.nan).astype(np.float32),
+                     np.where(has, share * lead_conf, np.nan),
                      np.where(has, lead, -1).astype(np.int32), params.void_window)
     if params.median == 0 or not np.all(np.isfinite(fused.depth)):
         return fused

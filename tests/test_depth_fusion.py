@@ -124,15 +124,63 @@ def test_confidence_fusion_follows_focus_and_confidence():
     assert np.all(df.fuse_by_confidence(maps, conf0, frames, params).source[:, left] != 0)
 
 
-def test_agreeing_maps_are_averaged_by_weight():
+def test_agreeing_maps_are_averaged_by_weight_in_inverse_depth():
     truth = np.full((8, 8), 1000.0)
     maps = np.stack([truth + 10, truth - 10, truth + 500]).astype(np.float32)
     conf = np.stack([np.full((8, 8), c, np.float32) for c in (0.9, 0.3, 0.5)])
     same = [textured((8, 8), 3)[None]] * 3  # no focus cue: evidence 1 for all
     fused = df.fuse_by_confidence(maps, conf, same, df.ConfidenceFusionParams(
-        agreement=0.05, median=0))
-    np.testing.assert_allclose(fused.depth, 1000 + 10 * (0.9 - 0.3) / 1.2, rtol=1e-5)
+        pick="weight", agreement=0.05, median=0))
+    expected = 1.2 / (0.9 / 1010 + 0.3 / 990)  # the weighted mean of 1/Z
+    assert abs(expected - 1005) > 0.01  # not the mean of Z
+    np.testing.assert_allclose(fused.depth, expected, rtol=1e-5)
     assert np.allclose(fused.confidence, 0.9 * 1.2 / 1.7, rtol=1e-5)
+
+
+def test_the_farthest_plausible_group_proposes():
+    """Stereo's gross errors at depth edges are nearer than the truth (a foreground carried
+    onto the background): of the plausible groups the farthest proposes, however confident a
+    nearer one is; a group under ``candidate_share`` of the largest weight is not plausible."""
+    near, far = np.full((8, 8), 700.0), np.full((8, 8), 4000.0)
+    maps = np.stack([near, far]).astype(np.float32)
+    same = [textured((8, 8), 3)[None]] * 2
+    params = df.ConfidenceFusionParams(median=0)
+    for c_far, expected in ((0.3, 4000.0), (0.02, 4000.0), (0.005, 700.0)):
+        conf = np.stack([np.full((8, 8), 0.9), np.full((8, 8), c_far)]).astype(np.float32)
+        fused = df.fuse_by_confidence(maps, conf, same, params)
+        np.testing.assert_allclose(fused.depth, expected, rtol=1e-6)
+        assert np.all(fused.source == (1 if expected == 4000.0 else 0))
+    # the largest weight instead: the confident near group wins
+    conf = np.stack([np.full((8, 8), 0.9), np.full((8, 8), 0.3)]).astype(np.float32)
+    fused = df.fuse_by_confidence(maps, conf, same, df.ConfidenceFusionParams(
+        pick="weight", median=0))
+    np.testing.assert_allclose(fused.depth, 700.0, rtol=1e-6)
+
+
+@pytest.mark.parametrize("nearer", df.NEARER)
+def test_dof_membership_is_the_coc_limit_over_the_coc(nearer):
+    """DOF (500, 1000) mm: in inverse depth its middle is 1.5e-3, its half-width 0.5e-3; 400 mm
+    is 1e-3 from the middle (CoC twice the limit), 4000 mm 1.25e-3 (2.5 times)."""
+    z = np.array([[[600.0, 999.0, 400.0, 4000.0, np.nan]]])
+    dof = [(500.0, 1000.0)]
+    if nearer == "larger":  # the same in disparity, f·B = 30000 px·mm
+        z, dof = 30000.0 / z, [(60.0, 30.0)]
+    m = df.dof_membership(z, dof, 2.0, nearer)
+    np.testing.assert_allclose(m[0, 0], [1, 1, 0.5**2, 0.4**2, 0], rtol=1e-6)
+    np.testing.assert_allclose(df.dof_membership(z, dof, 1.0, nearer)[0, 0],
+                               [1, 1, 0.5, 0.4, 0], rtol=1e-6)
+
+
+def test_a_group_outside_its_depth_of_field_is_discounted():
+    maps = np.stack([np.full((8, 8), 4000.0), np.full((8, 8), 2000.0)]).astype(np.float32)
+    conf = np.stack([np.full((8, 8), 0.9), np.full((8, 8), 0.5)]).astype(np.float32)
+    same = [textured((8, 8), 3)[None]] * 2
+    params = df.ConfidenceFusionParams(pick="weight", median=0)
+    dof = [(500.0, 1000.0), (1000.0, 5000.0)]  # 4000 mm is far outside group 0's
+    np.testing.assert_allclose(df.fuse_by_confidence(maps, conf, same, params).depth, 4000.0,
+                               rtol=1e-6)
+    fused = df.fuse_by_confidence(maps, conf, same, params, dof=dof)
+    np.testing.assert_allclose(fused.depth, 2000.0, rtol=1e-6)  # 0.9·0.4² = 0.144 < 0.5
 
 
 def test_nan_maps_are_voids_and_get_filled():
@@ -150,6 +198,10 @@ def test_nan_maps_are_voids_and_get_filled():
     lambda m, f: df.fuse_by_confidence(m, np.ones((2, 3, 3)), f, df.ConfidenceFusionParams()),
     lambda m, f: df.DfeetParams(void_window=4),
     lambda m, f: df.ConfidenceFusionParams(focus_measure="brenner"),
+    lambda m, f: df.ConfidenceFusionParams(pick="nearest"),
+    lambda m, f: df.ConfidenceFusionParams(candidate_share=1.5),
+    lambda m, f: df.fuse_by_confidence(m, np.ones(m.shape), f, df.ConfidenceFusionParams(),
+                                       dof=[(500.0, 1000.0)]),
     lambda m, f: df.DfeetParams(nearer="left"),
 ])
 def test_bad_input(call):
