@@ -14,7 +14,10 @@
   leaves valid; time per call (best of three, wall clock and process CPU time).
 - **Fusion.** Each scene at f/2, focused by ``plan_focus_settings`` for a 4 px circle of
   confusion over 0.5-4 m (three settings): stereo per group, DFEET, and the confidence fusion;
-  RMS of depth (mm) over the whole scene against every single group's map.
+  RMS of depth (mm) over the whole scene against every single group's map. The confidence
+  fusion is run with the groups' depths of field (what the benchmark knows from the plan),
+  without them (what ``dfd fuse`` does: stores carry no DOF), and with the previous rule (the
+  group of largest weight proposes, focus power 8, no DOF) for comparison.
 
 Writes ``benchmarks/STEREO.md`` and ``benchmarks/DOF_FUSION.md``.
 """
@@ -65,6 +68,13 @@ SCENES = [  # seed, textures: wall, floor, three objects
     (0, ("brick", "gravel", "astronaut", "coffee", "immunohistochemistry")),
     (1, ("retina", "grass", "chelsea", "rocket", "camera")),
     (2, ("hubble_deep_field", "brick", "moon", "astronaut", "gravel")),
+]
+# the scenes the confidence fusion's pick, powers and share were chosen on (not the ones above)
+FUSION_TUNING_SCENES = [
+    (5, ("brick", "grass", "chelsea", "rocket", "camera")),
+    (6, ("brick", "gravel", "moon", "coffee", "camera")),
+    (7, ("retina", "brick", "astronaut", "coffee", "gravel")),
+    (8, ("grass", "moon", "rocket", "immunohistochemistry", "brick")),
 ]
 THRESHOLDS = (0.5, 1.0, 2.0)
 
@@ -207,10 +217,22 @@ def fusion_section(backend: str) -> list[str]:
     lines += ["", f"Stereo per group on the {backend} backend; the fused maps use the "
               "groups' centre views as their frames and the stereo confidences. RMS of depth "
               "(mm) over every pixel, and bad 1 px of the disparity `f·B/Z`.", "",
+              "The RMS is set by a few thousand pixels of the 4 m wall beside the objects, "
+              "where stereo puts the wall at an object's depth (always nearer than the truth): "
+              "window matching and smoothing carry the object's disparity onto the wall, and "
+              "in the group focused far the defocused object's blur covers the wall beside "
+              "it, so that group, sharpest there, matches the object. The previous rule "
+              "(largest weight, focus power 8; its agreeing groups are now averaged in inverse "
+              "depth, which moves its RMS by under 0.1 mm) followed the sharp group into "
+              "these errors; "
+              "the confidence fusion now lets the farthest plausible group propose "
+              "(`kernels/depth_fusion.py`). \"confidence fusion\" is given the groups' depths "
+              "of field, \"no DOF\" is what `dfd fuse` runs (the stores carry none).", "",
               "| scene | map | RMS (mm) | bad 1 px | time (s) |",
               "| --- | --- | ---: | ---: | ---: |"]
     summary = []
-    for seed, textures in SCENES:
+    for seed, textures in SCENES + FUSION_TUNING_SCENES:
+        tuning = (seed, textures) in FUSION_TUNING_SCENES
         r = render(seed, textures, 2.0, focus)
         maps, confs = [], []
         for g in range(len(focus)):
@@ -220,10 +242,17 @@ def fusion_section(backend: str) -> list[str]:
         maps_a, confs_a = np.stack(maps).astype(np.float32), np.stack(confs)
         frames = [r.views[g, 1][None] for g in range(len(focus))]
         fused = {}
+        dof = [(s.near_mm, s.far_mm) for s in plan.settings]
+        previous = ConfidenceFusionParams(pick="weight", focus_power=8.0)
         for name, fn in (
                 ("DFEET", functools.partial(dfeet, maps_a, frames, DfeetParams())),
                 ("confidence fusion", functools.partial(fuse_by_confidence, maps_a, confs_a,
-                                                        frames, ConfidenceFusionParams()))):
+                                                        frames, ConfidenceFusionParams(),
+                                                        dof=dof)),
+                ("confidence fusion, no DOF", functools.partial(
+                    fuse_by_confidence, maps_a, confs_a, frames, ConfidenceFusionParams())),
+                ("previous confidence fusion", functools.partial(
+                    fuse_by_confidence, maps_a, confs_a, frames, previous))):
             t = time.perf_counter()
             fused[name] = (fn().depth, time.perf_counter() - t)
         entries = [(f"group {g}", m, math.nan) for g, m in enumerate(maps_a)]
@@ -231,18 +260,27 @@ def fusion_section(backend: str) -> list[str]:
         rms = {}
         for name, depth in ((n, d) for n, d, _ in entries):
             rms[name] = float(np.sqrt(np.nanmean((depth - r.depth_mm) ** 2)))
-        for name, depth, seconds in entries:
+        for name, depth, seconds in [] if tuning else entries:
             bad = disparity_metrics(FOCAL_PX * BASELINE_MM / depth, r.disparity)["bad1"]
             t = "–" if math.isnan(seconds) else f"{seconds:.2f}"
             lines.append(f"| {seed} ({textures[0]}) | {name} | {rms[name]:.1f} | "
                          f"{100 * bad:.2f} % | {t} |")
             print(seed, name, rms[name], bad, flush=True)
         best = min(v for k, v in rms.items() if k.startswith("group"))
-        summary.append((seed, best, rms["DFEET"], rms["confidence fusion"]))
-    lines += ["", "| scene | best single group (mm) | DFEET / best | confidence / best |",
-              "| --- | ---: | ---: | ---: |"]
-    for seed, best, a, b in summary:
-        lines.append(f"| {seed} | {best:.1f} | {a / best:.3f} | {b / best:.3f} |")
+        summary.append((seed, best, rms["DFEET"], rms["confidence fusion"],
+                        rms["confidence fusion, no DOF"], rms["previous confidence fusion"]))
+    tuning_seeds = ", ".join(str(s) for s, _ in FUSION_TUNING_SCENES)
+    lines += ["", f"Ratios to the best single group; scenes {tuning_seeds} (textures in "
+              "`FUSION_TUNING_SCENES`) are those the "
+              "confidence fusion's `pick`, `focus_power`, `dof_power` and `candidate_share` "
+              "were chosen on.", "",
+              "| scene | best single group (mm) | DFEET / best | confidence / best | "
+              "confidence, no DOF / best | previous confidence / best |",
+              "| --- | ---: | ---: | ---: | ---: | ---: |"]
+    for seed, best, *ratios in summary:
+        tag = f"{seed} (tuning)" if seed in dict(FUSION_TUNING_SCENES) else str(seed)
+        lines.append(f"| {tag} | {best:.1f} | " + " | ".join(f"{r / best:.3f}" for r in ratios)
+                     + " |")
     return lines
 
 
@@ -252,6 +290,8 @@ def main() -> None:
                     help="comma-separated CPU backends for the stereo (numpy is slow)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--no-fusion", action="store_true")
+    ap.add_argument("--no-stereo", action="store_true",
+                    help="only the fusion part (DOF_FUSION.md); STEREO.md is left as it is")
     ap.add_argument("--out-dir", default=str(ROOT / "benchmarks"))
     args = ap.parse_args()
     backends = []
@@ -262,9 +302,10 @@ def main() -> None:
         except (BackendUnavailable, ImportError) as e:
             print(f"skipping {name}: {e}", flush=True)
     out = Path(args.out_dir)
-    lines = ["# Three-view stereo (thesis 003, DERS style)", "", machine(), ""]
-    lines += stereo_section(backends, args.repeats)
-    (out / "STEREO.md").write_text("\n".join(lines) + "\n")
+    if not args.no_stereo:
+        lines = ["# Three-view stereo (thesis 003, DERS style)", "", machine(), ""]
+        lines += stereo_section(backends, args.repeats)
+        (out / "STEREO.md").write_text("\n".join(lines) + "\n")
     if not args.no_fusion:
         (out / "DOF_FUSION.md").write_text("\n".join(fusion_section(backends[0])) + "\n")
 
