@@ -74,6 +74,13 @@ def test_stereo_writes_groups_and_the_fused_maps(views_store, views_dump):
         assert np.mean(err < 1) > 0.8, name
 
 
+def test_eval_of_the_disparity_is_in_pixels(views_store, views_dump, capsys):
+    assert run_cli("eval", views_store, "--gt", views_dump / "ground_truth_disparity.npy",
+                   "--array", "disparity") == 0
+    metrics = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert metrics["unit"] == "px" and metrics["rms"] < 2.0
+
+
 def test_eval_and_fuse_of_two_stores(views_store, views_dump, tmp_path, capsys):
     out = tmp_path / "fused.zarr"
     assert run_cli("fuse", "-q", views_store, views_store, "--out", out) == 0

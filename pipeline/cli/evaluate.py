@@ -30,7 +30,7 @@ def evaluate(store: Path, gt: Path, name: str, plot: Path | None) -> None:
         plot_column_profile,
     )
     from pipeline.store.atomic import check_output_file
-    from pipeline.store.layout import dfd_attrs, open_store, read_array, require_array
+    from pipeline.store.layout import array_unit, open_store, read_array, require_array
 
     if plot is not None:
         check_output_file(plot, outside=store)
@@ -39,14 +39,13 @@ def evaluate(store: Path, gt: Path, name: str, plot: Path | None) -> None:
     estimate = np.asarray(read_array(group, name), dtype=np.float64)
     truth = load_ground_truth(gt, estimate.shape, crop)
     metrics = depth_metrics(estimate, truth)
-    metrics["unit"] = dfd_attrs(group).get("depth_unit")
+    metrics["unit"] = array_unit(group, name)
     if name.split("/")[-1] == "blur":
         from kernels.defocus_map.metrics import blur_errors
 
         sparse_name = name[: -len("blur")] + "blur_edges"
         sparse = np.asarray(group[sparse_name][...]) if sparse_name in group else None
         metrics.update(blur_errors(estimate, truth, sparse))
-        metrics["unit"] = "px"
     if plot is not None:
-        plot_column_profile(estimate, truth, metrics["unit"], plot)
+        plot_column_profile(estimate, truth, metrics["unit"] or "no unit", plot)
     click.echo(json_metrics(metrics))

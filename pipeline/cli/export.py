@@ -19,17 +19,22 @@ def export(store: Path, name: str, out: Path, index: int | None) -> None:
     """Write one array to .npy, .tif or .png (depth PNGs get a colour map and legend)."""
 
     from pipeline.stages.export import check_export_path, write_array
-    from pipeline.store.layout import dfd_attrs, open_store, read_array, require_array
+    from pipeline.store.layout import (
+        DEPTH_ARRAYS,
+        PIXEL_ARRAYS,
+        array_unit,
+        open_store,
+        read_array,
+        require_array,
+    )
 
     check_export_path(out, store)
     group = open_store(store)
     arr = require_array(group, name)
     data = read_array(group, name, Ellipsis if index is None else _plane(arr, index, name))
     leaf = name.split("/")[-1]
-    depth_like = leaf in ("depth", "depth_propagated", "delta_sigma", "aif_index", "blur",
-                          "blur_edges")
-    unit = dfd_attrs(group).get("depth_unit") if leaf in ("depth", "depth_propagated") else (
-        "px" if leaf in ("delta_sigma", "blur", "blur_edges") else None)
+    depth_like = leaf in DEPTH_ARRAYS + PIXEL_ARRAYS + ("aif_index",)
+    unit = array_unit(group, name)
     cmap = "turbo" if depth_like else (
         "magma" if leaf in ("confidence", "confidence_propagated") else None)
     write_array(data, out, leaf, unit, cmap)

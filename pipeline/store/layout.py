@@ -175,6 +175,19 @@ def dfd_attrs(group: zarr.Group) -> dict[str, Any]:
     return dict(group.attrs["dfd"])
 
 
+DEPTH_ARRAYS = ("depth", "depth_propagated")
+PIXEL_ARRAYS = ("delta_sigma", "blur", "blur_edges", "disparity")
+
+
+def array_unit(group: zarr.Group, name: str) -> str | None:
+    """The unit of array ``name``: the store's depth unit for depths, ``px`` for blurs, Δσ
+    and disparities, ``None`` for the rest (confidences, indices, images)."""
+    leaf = name.split("/")[-1]
+    if leaf in DEPTH_ARRAYS:
+        return dfd_attrs(group).get("depth_unit")
+    return "px" if leaf in PIXEL_ARRAYS else None
+
+
 def stack_manifest(group: zarr.Group) -> Manifest:
     """The typed manifest a store was ingested with."""
     return parse_manifest(dfd_attrs(group)["manifest"], f"{group.store} manifest")
