@@ -132,6 +132,13 @@ def test_edge_fields_match_the_reference(stages, shape, seed):
         m = np.hypot(gx, gy)
         margin = spread + 8 * eps[0] / np.maximum(m, ref.TINY) + 1e-5
         tie |= np.abs(polarity[1] + params.line_threshold) <= margin
+        # the step reading's floor for a line (line_min_blur): near it, float32 may decide
+        # either way; compare t = σ² + σd² with the same bound as the step estimate's
+        t_step = ref.blur_from_ratio(ratio, s0, params.gradient_sigma,
+                                     params.max_blur) ** 2 + sd2
+        t_floor = params.line_min_blur**2 + sd2
+        t_bound = 2 * t_step * (1 + t_step / s0**2) * (rel0 + peaks[1][1]) + 16 * U * t_step
+        tie |= np.abs(t_step - t_floor) <= t_bound + 1e-9
 
     _, gscale = ref.image_statistics(img, params)
     edges = ref.canny_edges(want, params, noise, gscale)

@@ -103,6 +103,20 @@ def test_thin_lines_need_the_line_model():
     assert np.median(step.sigma[0][edges]) < 0.8 * expected
 
 
+@pytest.mark.parametrize("width", [3.0, 5.0])
+def test_an_in_focus_bar_is_two_steps_not_a_line(width):
+    """A sharp bar a few px wide meets the polarity test (its other flank is near), and the
+    line formula reads it as blurred (0.75-1.9 px for widths 2-6 at σd = 2); its step
+    reading is the anti-aliasing only (σ² ≤ 1/12 px²), below ``line_min_blur``."""
+    img = 0.2 + 0.5 * supersampled((81, 81), lambda y, x: np.abs(x - 40.2) < width / 2)
+    fields, edges = edge_blur_of(img, ref.DefocusMapParams())
+    assert edges.sum() > 40 and not fields.line[edges].any()
+    assert np.median(fields.sigma[0][edges]) <= math.sqrt(PIXEL_VARIANCE) + 0.05
+    # without the floor (the earlier rule) the same bar is a line and reads blurred
+    old, edges = edge_blur_of(img, ref.DefocusMapParams(line_min_blur=0.0))
+    assert old.line[edges].all() and np.median(old.sigma[0][edges]) > 0.5
+
+
 def test_noise_gradient_variance_matches_white_noise():
     rng = np.random.default_rng(3)
     noise = rng.normal(0, 0.05, (400, 400))
@@ -187,7 +201,7 @@ def test_canny_finds_one_thin_line_and_respects_thresholds():
     assert (rows == 1).all()  # one pixel per row, a thin edge
     # the high threshold is never below noise_threshold noise standard deviations
     noise = scale / (params.noise_threshold * math.sqrt(
-        ref.noise_gradient_variance(1.0, 4.0, 1.0)))
+        ref.noise_gradient_variance(params.gradient_sigma, params.truncate, 1.0)))
     assert not ref.canny_edges(fields, params, noise * 1.01, scale).any()
 
 
@@ -219,6 +233,29 @@ def test_segment_mean_and_fill():
     np.testing.assert_allclose(out.spread[:, :3], 1.0)
     none = propagate_by_segments(np.full(seg.shape, np.nan), weights * 0, seg)
     assert (none.blur == 0).all() and (none.rings == -1).all()
+
+
+def test_segments_with_too_few_edges_are_filled_from_neighbours():
+    seg = np.zeros((4, 9), np.int32)
+    seg[:, 3:6], seg[:, 6:] = 1, 2
+    values = np.full(seg.shape, np.nan)
+    values[0, 0], values[1, 1] = 1.0, 3.0  # segment 0: two edges, mean 2
+    values[0, 3], values[1, 4], values[2, 5] = 4.0, 4.0, 4.0  # segment 1: three, mean 4
+    values[3, 8] = 7.0  # segment 2: one stray edge
+    weights = np.isfinite(values).astype(float)
+    # float32 output of float64 means of small integers: exact up to float32 rounding
+    tol = dict(rtol=1e-6, atol=0)
+    out = propagate_by_segments(values, weights, seg, min_support=2)
+    np.testing.assert_allclose(out.blur[:, :3], 2.0, **tol)
+    np.testing.assert_allclose(out.blur[:, 6:], 4.0, **tol)  # its only neighbour's mean
+    assert (out.rings[:, 6:] == 1).all() and (out.support[:, 6:] == 0).all()
+    out = propagate_by_segments(values, weights, seg, min_support=3)
+    np.testing.assert_allclose(out.blur, 4.0, **tol)
+    assert (out.rings[:, :3] == 1).all() and (out.rings[:, 3:6] == 0).all()
+    # no segment reaches the floor: every segment with an edge keeps its own mean
+    out = propagate_by_segments(values, weights, seg, min_support=10)
+    np.testing.assert_allclose(out.blur[:, 6:], 7.0, **tol)
+    assert (out.rings == 0).all()
 
 
 def test_matting_laplacian_is_levins_eq12():
@@ -284,7 +321,10 @@ def test_defocus_map_outputs_and_layering():
     assert np.isnan(out.blur_edges[~out.edges]).all()
     assert np.isfinite(out.blur_edges[out.edges]).all()
     left, right = np.median(out.blur[:, 8:56]), np.median(out.blur[:, 72:120])
-    assert left < 1.2 and 2.0 < right < 4.0
+    # the texture is noise blurred by 1.2 px: its edges lie closer than 3σ at σ = 3, so
+    # they read low (neighbouring edges interfere; 1.8 px here with the defaults, 2.4 with
+    # σd = 1), and the sharp half's bars read near 0 (0.3 px; 0.9 with σd = 1 and no floor)
+    assert left < 0.6 and 1.5 < right < 4.0
 
 
 def test_confidence_is_lower_for_blurry_texture_than_for_sharp_texture():
@@ -312,7 +352,7 @@ def test_per_pixel_stages_on_a_tile_with_pixel_reach_equal_the_whole_image(param
     img = two_planes(seed=9)
     reach = ref.pixel_reach(params)
     whole = ref.edge_fields(img, params, 0.003)
-    y0, y1, x0, x1 = 40, 56, 44, 84
+    y0, y1, x0, x1 = 44, 52, 44, 84  # the defaults' reach is 42 px; the image is 96×128
     block = (slice(y0 - reach, y1 + reach), slice(x0 - reach, x1 + reach))
     tile = ref.edge_fields(img[block], params, 0.003)
     inner = (slice(reach, reach + y1 - y0), slice(reach, reach + x1 - x0))

@@ -86,7 +86,8 @@ __kernel void edge_blur(__global const float *gx, __global const float *gy,
                         __global const float *mag, __constant float *s0,
                         __constant float *noise, const int nk, const int h, const int w,
                         const float sd, const float max_blur, const int auto_model,
-                        const float line_threshold, const float reach,
+                        const float line_threshold, const float line_min_blur,
+                        const float reach,
                         __global float *sigma, __global float *error,
                         __global uchar *line_out) {
     const int x = get_global_id(0), y = get_global_id(1);
@@ -118,7 +119,9 @@ __kernel void edge_blur(__global const float *gx, __global const float *gy,
             }
             polarity = lowest / m;
         }
-        is_line = polarity < -line_threshold;
+        // a line also needs a step reading of line_min_blur (reference.edge_fields)
+        const float step = blur_from_u(ratio * ratio - 1.0f, s0[0], sd, max_blur);
+        is_line = polarity < -line_threshold && step >= line_min_blur;
     }
     line_out[o] = (uchar)is_line;
     for (int k = 0; k < nk; ++k) {

@@ -102,8 +102,8 @@ class OpenCLStages:
             self._run("edge_blur", size, gx0, gy0, mag, s0, noise, np.int32(nk), np.int32(h),
                       np.int32(w), np.float32(params.gradient_sigma),
                       np.float32(params.max_blur), np.int32(params.edge_model == "auto"),
-                      np.float32(params.line_threshold), np.float32(ref.line_reach(params)),
-                      sigma, error, line)
+                      np.float32(params.line_threshold), np.float32(params.line_min_blur),
+                      np.float32(ref.line_reach(params)), sigma, error, line)
             out_gx = np.empty((h, w), np.float32)
             out_gy = np.empty((h, w), np.float32)
             out_m = np.empty((h, w), np.float32)

@@ -49,12 +49,17 @@ def segment_adjacency(segments: NDArray[np.int32]) -> sparse.csr_matrix:
 
 
 def propagate_by_segments(values: NDArray, weights: NDArray,
-                          segments: NDArray[np.int32]) -> SegmentBlur:
+                          segments: NDArray[np.int32], min_support: float = 0.0) -> SegmentBlur:
     """Weighted mean of ``values`` over each segment (seed 001 §3.2), then filled outward.
 
     ``values`` is the edge blur (NaN off edges), ``weights`` its non-negative weights (only
     finite values with positive weight count). Means are computed in float64 with
     ``np.bincount``, so the result does not depend on the order of pixels.
+
+    ``min_support``: a segment whose total weight is below this is filled from its
+    neighbours like one without edges (a large segment holding one or two stray edges, e.g.
+    the sharp rim of an occluder, otherwise takes their blur for its whole area). If no
+    segment reaches it, every segment with an edge keeps its own mean.
     """
     seg = np.asarray(segments)
     n = int(seg.max()) + 1
@@ -67,6 +72,8 @@ def propagate_by_segments(values: NDArray, weights: NDArray,
     first = np.bincount(labels, weights=w * v, minlength=n)
     second = np.bincount(labels, weights=w * v * v, minlength=n)
     has = total > 0
+    if (total >= min_support).any():
+        has &= total >= min_support
     mean = np.where(has, first / np.where(has, total, 1.0), 0.0)
     var = np.where(has, second / np.where(has, total, 1.0) - mean * mean, 0.0)
     spread = np.sqrt(np.clip(var, 0.0, None))

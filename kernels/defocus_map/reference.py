@@ -28,7 +28,9 @@ The method, stage by stage (equation numbers are seed 001's):
    Zhuo & Sim's joint bilateral filter (Eq. 11). The result at edges is ``blur_edges``.
 4. **Segmentation and propagation** (Eq. 14-17, §3.2): Felzenszwalb-Huttenlocher segments
    of the image (optionally L0-smoothed first, Fig. 6), each given the mean edge blur inside
-   it (:mod:`kernels.defocus_map.propagation`); or Zhuo & Sim's matting Laplacian.
+   it (:mod:`kernels.defocus_map.propagation`); or Zhuo & Sim's matting Laplacian. A segment
+   holding fewer than ``segment_min_edges`` edges is filled from its neighbours, as one
+   without edges is (a NumPy step after the backends' per-pixel stages, shared by all).
 5. **Confidence**, low where defocus blur cannot be told from blurry texture (§3.3):
    per edge, ``c_e = c_precision · c_soft · c_consistency``, with ``c_precision`` from the
    noise carried through Eq. 10 (weak edges: the gradient peaks are noisy relative to their
@@ -74,9 +76,10 @@ class DefocusMapParams:
     """Parameters of the single-image defocus map (defaults: seed 001 where it gives them)."""
 
     reblur_sigmas: tuple[float, ...] = (1.0,)  # σ0, seed §2.2: "we set the re-blurring σ0 = 1"
-    gradient_sigma: float = 1.0  # σd of the derivative-of-Gaussian gradient (Canny's σ)
+    gradient_sigma: float = 2.0  # σd of the derivative-of-Gaussian gradient (Canny's σ)
     edge_model: str = "auto"  # "step": Eq. 10 everywhere; "auto": steps and thin lines
     line_threshold: float = 0.4  # opposite slope (share of the edge's) that makes a line
+    line_min_blur: float = 0.5  # a line needs a step reading of at least this (px)
     truncate: float = 4.0  # Gaussian taps reach ceil(truncate·σ)
     canny_high: float = 0.05  # seed §2.2, of the largest gradient magnitude
     canny_low_ratio: float = 0.4  # MATLAB's low/high ratio
@@ -91,6 +94,7 @@ class DefocusMapParams:
     segment_sigma: float = 0.8  # seed §3.2
     segment_k: float = 70.0  # seed §3.2, grey levels of 0-255
     segment_min_size: int = 10  # seed §3.2
+    segment_min_edges: int = 10  # a segment with fewer edges is filled from its neighbours
     propagation: str = "segments"
     matting_lambda: float = 0.001  # Zhuo & Sim's demo
     matting_epsilon: float = 1e-5
@@ -119,6 +123,10 @@ class DefocusMapParams:
                              f"got {self.edge_model!r}")
         if not 0 <= self.line_threshold <= 1:
             raise ValueError(f"line_threshold must be in [0, 1], got {self.line_threshold}")
+        if not 0 <= self.line_min_blur <= self.max_blur:
+            raise ValueError(f"line_min_blur must be in [0, max_blur], got {self.line_min_blur}")
+        if self.segment_min_edges < 1:
+            raise ValueError(f"segment_min_edges must be >= 1, got {self.segment_min_edges}")
         if self.cleanup not in CLEANUPS:
             raise ValueError(f"cleanup must be one of {', '.join(CLEANUPS)}, got {self.cleanup!r}")
         if self.presmooth not in PRESMOOTHS:
@@ -337,8 +345,15 @@ def edge_fields(image: NDArray, params: DefocusMapParams, noise_sigma: float) ->
 
     With ``edge_model = "auto"``, a pixel whose gradient meets an opposite slope of at
     least ``line_threshold`` of its own at twice the line spread of the first scale
-    (:func:`line_polarity`) is a thin line and takes :func:`line_blur_from_ratio`; every
-    other pixel is a step (Eq. 10). ``"step"`` is Eq. 10 everywhere, as the seed has it.
+    (:func:`line_polarity`), and whose step reading (Eq. 10 at the first scale) is at least
+    ``line_min_blur``, is a thin line and takes :func:`line_blur_from_ratio`; every other
+    pixel is a step (Eq. 10). ``"step"`` is Eq. 10 everywhere, as the seed has it.
+
+    ``line_min_blur``: a line of width ``w`` is a thin line (one gradient pair, Eq. 7 with
+    ``1/σt²`` peaks) only while ``w`` is below about its blur; wider, its two flanks are
+    separate steps, and the step reading is then small. An in-focus bar of texture meets the
+    polarity test (its other flank is near) but reads 1-1.5 px by the line formula and about
+    0 by Eq. 10, so an edge whose step reading is below ``line_min_blur`` stays a step.
     """
     img = np.asarray(image, np.float64)
     scales = gradient_scales(params, noise_sigma)
@@ -361,7 +376,9 @@ def edge_fields(image: NDArray, params: DefocusMapParams, noise_sigma: float) ->
         s0 = params.reblur_sigmas[0]
         line_t = np.hypot(line_blur_from_ratio(ratios[0], s0, sd, params.max_blur), sd)
         distance = np.minimum(2.0 * line_t, line_reach(params))
-        line = line_polarity(gx, gy, distance) < -params.line_threshold
+        step_first = blur_from_ratio(ratios[0], s0, sd, params.max_blur)
+        line = ((line_polarity(gx, gy, distance) < -params.line_threshold)
+                & (step_first >= params.line_min_blur))
     else:
         line = np.zeros(img.shape, bool)
     sigmas, errors = [], []
@@ -581,7 +598,7 @@ def defocus_map(image: NDArray, params: DefocusMapParams | None = None,
     seg_input = l0_smooth(img, params.l0_lambda) if params.presmooth == "l0" else img
     segments = segment(seg_input, params.segment_sigma, params.segment_k,
                        params.segment_min_size)
-    found = propagate_by_segments(blur_edges, uniform, segments)
+    found = propagate_by_segments(blur_edges, uniform, segments, params.segment_min_edges)
     if params.propagation == "matting":
         blur = propagate_by_matting(img, blur_edges, params.matting_lambda,
                                     params.matting_epsilon)

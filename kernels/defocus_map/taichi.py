@@ -103,7 +103,8 @@ def _kernels() -> dict[str, Any]:
 
     @ti.kernel
     def edge_blur(gx: f2, gy: f2, mag: f3, s0: f1, noise: f1, sd: ti.f32, max_blur: ti.f32,
-                  auto_model: ti.i32, line_threshold: ti.f32, reach: ti.f32, sigma: f3,
+                  auto_model: ti.i32, line_threshold: ti.f32, line_min_blur: ti.f32,
+                  reach: ti.f32, sigma: f3,
                   error: f3, line_out: ti.types.ndarray(dtype=ti.u8, ndim=2)):
         h, w = gx.shape[0], gx.shape[1]
         nk = sigma.shape[0]
@@ -135,7 +136,8 @@ def _kernels() -> dict[str, Any]:
                         dn = bilinear(gx, py, px, h, w) * nx + bilinear(gy, py, px, h, w) * ny
                         lowest = ti.min(lowest, dn)
                     polarity = lowest / m
-                if polarity < -line_threshold:
+                step = blur_from_u(ratio * ratio - 1.0, s0[0], sd, max_blur)
+                if polarity < -line_threshold and step >= line_min_blur:
                     is_line = 1
             line_out[y, x] = ti.cast(is_line, ti.u8)
             for k in range(nk):
@@ -266,7 +268,8 @@ class TaichiStages:
                            self._array(np.array([s.peak_noise for s in scales])),
                            float(params.gradient_sigma), float(params.max_blur),
                            int(params.edge_model == "auto"), float(params.line_threshold),
-                           float(ref.line_reach(params)), sigma, error, line)
+                           float(params.line_min_blur), float(ref.line_reach(params)), sigma,
+                           error, line)
             out_gx, out_gy = gx0.to_numpy(), gy0.to_numpy()
             out_s, out_e, out_l = sigma.to_numpy(), error.to_numpy(), line.to_numpy()
         return ref.EdgeFields(out_gx, out_gy, np.hypot(out_gx, out_gy), out_s, out_e,
