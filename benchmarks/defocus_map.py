@@ -2,7 +2,8 @@
 
 ``python -m benchmarks.defocus_map`` renders six 640×480 layered scenes
 (:mod:`kernels.render_single`; real scikit-image textures, shot and read noise; seeds and
-texture sets that were not used while choosing the defaults) and writes
+scenes that were not used while choosing the defaults: those were chosen on
+``TUNING_SCENES``, seeds 301-304, which this benchmark never reports) and writes
 ``benchmarks/DEFOCUS_MAP.md`` and ``benchmarks/results/defocus_map.json``:
 
 - **Accuracy** of the seed's method (segment-mean propagation) and of Zhuo & Sim's matting
@@ -76,6 +77,21 @@ SCENES = (
     BenchScene("strong noise", ("chelsea", "hubble_deep_field", "camera", "brick"),
                LayeredScene(SHAPE, planes=4, full_well=2000.0, read_noise=0.01, seed=106),
                False),
+)
+
+
+# The scenes the defaults were chosen on (gradient_sigma, line_min_blur, segment_min_edges),
+# held apart from SCENES: other seeds and layouts, with the same five sharp textures in other
+# orders (there are no other sharp ones). Not reported here; kept so the choice can be redone.
+TUNING_SCENES = (
+    BenchScene("tuning 1", ("brick", "gravel", "grass", "hubble_deep_field"),
+               LayeredScene(SHAPE, planes=4, focus_side="far", seed=301), True),
+    BenchScene("tuning 2", ("immunohistochemistry", "grass", "gravel", "brick"),
+               LayeredScene(SHAPE, planes=4, focus_side="near", seed=302), True),
+    BenchScene("tuning 3", ("gravel", "hubble_deep_field", "brick", "grass"),
+               LayeredScene(SHAPE, planes=4, slanted_backdrop=True, seed=303), True),
+    BenchScene("tuning 4", ("grass", "immunohistochemistry", "brick", "gravel"),
+               LayeredScene(SHAPE, planes=4, focus_side="far", seed=304), True),
 )
 
 
@@ -232,8 +248,10 @@ def markdown(results: dict[str, Any]) -> str:
         "photographs of layered "
         "scenes (`kernels/render_single.py`: four planes, real scikit-image textures, shot "
         "noise at 20 000 e⁻ and read noise 0.002 unless said, σ from 0 to 4 px through a "
-        "50 mm f/2 lens focused at 1.5 m). Seeds and texture sets differ from those the "
-        "defaults were chosen on. The photographs among the textures (rocket, chelsea, "
+        "50 mm f/2 lens focused at 1.5 m). Held out: the defaults were chosen on four other "
+        "sharp-texture scenes (`TUNING_SCENES`, seeds 301-304; the same five sharp textures "
+        "in other orders and layouts, as there are no others), never on these. "
+        "The photographs among the textures (rocket, chelsea, "
         "coffee, astronaut, camera, moon, retina) have depth of field of their own, which the "
         "truth counts as σ = 0; the 'sharp textures' scenes use only brick, gravel, grass, "
         "immunohistochemistry and hubble_deep_field. "
