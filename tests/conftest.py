@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 import tifffile
 
+from kernels.backends import BACKENDS, BackendSpec, get_backend
+from kernels.runtime import BackendUnavailable
 from pipeline.cli import main
 from pipeline.simulate.focus_stack import SimulationSpec, simulate
 
@@ -18,6 +20,35 @@ SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 
 def run_cli(*args: str) -> int:
     return main([str(a) for a in args])
+
+
+FAST_BACKENDS = tuple(b for b in BACKENDS if b != "numpy")
+
+
+def start_backend(name: str):
+    """Backend ``name``, started; an explicit skip with the reason where it cannot start here."""
+    try:
+        b = get_backend(BackendSpec(name))
+        b.describe()
+    except (BackendUnavailable, ImportError) as e:
+        pytest.skip(f"{name} cannot start here: {e}")
+    return b
+
+
+@pytest.fixture(params=FAST_BACKENDS, ids=FAST_BACKENDS, scope="module")
+def backend(request):
+    """Each fast backend that starts here (a module may define its own ``backend``)."""
+    return start_backend(request.param)
+
+
+@pytest.fixture()
+def geometric_opencl():
+    """:mod:`kernels.geometric.opencl`, started, for tests that change its module constants."""
+    pytest.importorskip("pyopencl")
+    import kernels.geometric.opencl as gocl
+
+    start_backend("opencl")
+    return gocl
 
 
 def gpu_present() -> bool:

@@ -26,19 +26,6 @@ from kernels.scale_space import BlurBank
 from pipeline.config.sections import PipelineConfig
 from tests.conftest import gpu_present, run_cli
 
-FAST = [b for b in BACKENDS if b != "numpy"]
-
-
-@pytest.fixture(params=FAST, ids=FAST, scope="module")
-def backend(request):
-    """Each fast backend that starts here; an explicit skip with the reason otherwise."""
-    try:
-        b = get_backend(BackendSpec(request.param))
-        b.describe()
-    except (BackendUnavailable, ImportError) as e:
-        pytest.skip(f"{request.param} cannot start here: {e}")
-    return b
-
 
 def _random_stack(seed: int, shape: tuple[int, int], stage: bool = False):
     """A rendered stack with random optics, texture and surface; its sweep and search plan."""
@@ -117,15 +104,9 @@ def test_backend_matches_reference(backend, seed, shape, stage, params):
 
 
 @pytest.mark.parametrize("width", [1, 8])
-def test_opencl_vector_widths_match_reference(width, monkeypatch):
+def test_opencl_vector_widths_match_reference(width, geometric_opencl, monkeypatch):
     """The GPU code path (one column per work-item) and the AVX2 one, run on this CPU."""
-    pytest.importorskip("pyopencl")
-    import kernels.geometric.opencl as gocl
-
-    try:
-        gocl.describe()
-    except BackendUnavailable as e:
-        pytest.skip(f"opencl cannot start here: {e}")
+    gocl = geometric_opencl
     monkeypatch.setattr(gocl, "VECTOR_WIDTH", width)
     frames, sweep, depth_range, pairs, intervals, bank, noise = _random_stack(7, (45, 77))
     params = geo.GeometricParams()

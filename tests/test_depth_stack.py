@@ -30,14 +30,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from kernels.backends import BACKENDS, BackendSpec, get_backend
 from kernels.fusion import fuse_pair_depths
 from kernels.geometric import reference as geo
 from kernels.optics import ImageDistanceSweep, StageSweep, ThinLens
-from kernels.runtime import BackendUnavailable
 from tests.test_backend_parity import _random_stack
 
-FAST = [b for b in BACKENDS if b != "numpy"]
 ULP = 2.0**-24
 
 # odd sizes: 97×131 spans strips and work-groups, 23×19 is smaller than the widest blur kernel,
@@ -45,16 +42,6 @@ ULP = 2.0**-24
 CASES = [(0, (97, 131), False), (2, (64, 70), True), (3, (23, 19), False),
          (11, (203, 157), False)]
 IDS = [f"seed{s}-{h}x{w}{'-stage' if st else ''}" for s, (h, w), st in CASES]
-
-
-@pytest.fixture(params=FAST, ids=FAST, scope="module")
-def backend(request):
-    try:
-        b = get_backend(BackendSpec(request.param))
-        b.describe()
-    except (BackendUnavailable, ImportError) as e:
-        pytest.skip(f"{request.param} cannot start here: {e}")
-    return b
 
 
 def _case(seed, shape, stage):
@@ -209,15 +196,9 @@ def test_no_pairs_gives_no_depth(backend):
 
 
 @pytest.mark.parametrize("width", [1, 8])
-def test_opencl_vector_widths_fuse_like_the_reference(width, monkeypatch):
+def test_opencl_vector_widths_fuse_like_the_reference(width, geometric_opencl, monkeypatch):
     """The GPU code path (one column per work-item, blocks of LS columns) and the AVX2 one."""
-    pytest.importorskip("pyopencl")
-    import kernels.geometric.opencl as gocl
-
-    try:
-        gocl.describe()
-    except BackendUnavailable as e:
-        pytest.skip(f"opencl cannot start here: {e}")
+    gocl = geometric_opencl
     monkeypatch.setattr(gocl, "VECTOR_WIDTH", width)
     frames, _, depth_range, pairs, intervals, bank, noise, maps = _case(7, (45, 77), False)
     args = (frames, pairs, intervals, bank, geo.GeometricParams(), noise, maps, depth_range)

@@ -24,24 +24,12 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from kernels.backends import BACKENDS, BackendSpec, get_backend
+from kernels.backends import BackendSpec, get_backend
 from kernels.render_structured import stripe_pattern
 from kernels.runtime import BackendUnavailable
 from kernels.structured_light import reference as sl
 
-FAST = [b for b in BACKENDS if b != "numpy"]
 EPS32 = float(np.finfo(np.float32).eps)
-
-
-@pytest.fixture(params=FAST, ids=FAST, scope="module")
-def backend(request):
-    """Each fast backend that starts here; an explicit skip with the reason otherwise."""
-    try:
-        b = get_backend(BackendSpec(request.param))
-        b.describe()
-    except (BackendUnavailable, ImportError) as e:
-        pytest.skip(f"{request.param} cannot start here: {e}")
-    return b
 
 
 def _case(seed, shape, period, duty, noise=0.01, holes=True):
