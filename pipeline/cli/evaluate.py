@@ -12,7 +12,7 @@ from pathlib import Path
 import click
 
 
-@click.command(name="eval")
+@click.command(name="eval", short_help="Print RMS (Eq. 39), MAE and valid fraction as JSON.")
 @click.argument("store", type=click.Path(path_type=Path))
 @click.option("--gt", type=click.Path(path_type=Path), required=True,
               help="Ground-truth depth (.npy).")
