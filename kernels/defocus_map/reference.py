@@ -31,15 +31,17 @@ The method, stage by stage (equation numbers are seed 001's):
    it (:mod:`kernels.defocus_map.propagation`); or Zhuo & Sim's matting Laplacian. A segment
    holding fewer than ``segment_min_edges`` edges is filled from its neighbours, as one
    without edges is (a NumPy step after the backends' per-pixel stages, shared by all).
-5. **Confidence**, low where defocus blur cannot be told from blurry texture (§3.3):
-   per edge, ``c_e = c_precision · c_soft · c_consistency``, with ``c_precision`` from the
-   noise carried through Eq. 10 (weak edges: the gradient peaks are noisy relative to their
-   height; soft edges: Eq. 10 amplifies a relative error in ``R`` by ``1 + σt²/σ0²``),
-   ``c_soft = σa²/(σa² + σ²)`` (a soft edge may be a sharp edge out of focus or a soft edge
-   in focus), and the agreement of the re-blur scales; per segment, the mean ``c_e`` times
-   the support (isolated edges: few of them) times the agreement of the edge blurs inside it
-   (blurry texture next to sharp texture in one region); segments filled from neighbours
-   lose half of it per ring.
+5. **Confidence**, low where defocus blur cannot be told from blurry texture (§3.3), as
+   ``c = 1/(1 + (E/confidence_px)²)`` of an expected error ``E`` of the dense map, a sum
+   of squares (:func:`dense_confidence`): the *ambiguity* of the reading ``b`` against the
+   image's blur floor ``s`` (a low percentile of the segment blurs: the sharpest texture's
+   own softness at best), ``b − √(b² − s²)`` (all of ``b`` near the floor, where a soft
+   edge may be a sharp edge out of focus or a soft edge in focus; little far above it); the
+   spread of the segment's edge blurs (blurry texture next to sharp texture in one region);
+   its support (isolated edges: few of them); the disagreement of the segment's value with
+   the edge blur around the pixel; segments filled from neighbours add ``s`` and a share
+   per ring. It ranks the map's errors (sparsification, ``benchmarks/DEFOCUS_MAP.md``): the
+   blur at edges alone does not (blurred planes read well, soft in-focus texture ~1 px high).
 
 Per-pixel stages (1 and the guided filter of 3) are what the fast backends implement: the
 top-level :func:`defocus_map` takes them as a :class:`PixelStages` object. Filters use
@@ -98,10 +100,12 @@ class DefocusMapParams:
     propagation: str = "segments"
     matting_lambda: float = 0.001  # Zhuo & Sim's demo
     matting_epsilon: float = 1e-5
-    precision_px: float = 0.5  # c_precision = 1/(1 + (δσ/precision_px)²)
-    ambiguity_blur: float = 4.0  # σa of c_soft
-    support_edges: float = 8.0  # c_support = S/(S + support_edges)
-    agreement_px: float = 0.75  # c_agree = 1/(1 + (spread/agreement_px)²)
+    confidence_px: float = 1.0  # c = 1/(1 + (E/confidence_px)²), E the expected error (px)
+    floor_percentile: float = 10.0  # the image's blur floor: this percentile of segment blur
+    spread_weight: float = 0.5  # E² gains (spread_weight · spread of the segment's edges)²
+    support_px2: float = 5.0  # E² gains support_px2 / N (N edges in the segment)
+    local_sigma: float = 16.0  # Gaussian reach of the local edge blur (px)
+    fill_px: float = 0.5  # E of a filled segment gains this per ring (plus the floor)
     noise_floor: float = 0.002  # σn used for confidence is at least this (model error)
     segment_context: int = 32  # extra halo for the non-local stages (see halo)
 
@@ -141,7 +145,12 @@ class DefocusMapParams:
             raise ValueError("segment_k must be > 0, segment_min_size >= 1, segment_sigma >= 0")
         if self.segment_context < 0:
             raise ValueError(f"segment_context must be >= 0, got {self.segment_context}")
-        for name in ("precision_px", "ambiguity_blur", "support_edges", "agreement_px",
+        if not 0 <= self.floor_percentile <= 100:
+            raise ValueError(f"floor_percentile must be in [0, 100], got {self.floor_percentile}")
+        for name in ("spread_weight", "support_px2", "fill_px"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("confidence_px", "local_sigma",
                      "consistency", "matting_lambda", "matting_epsilon", "l0_lambda"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
@@ -516,14 +525,6 @@ def combine_scales(fields: EdgeFields, edges: NDArray[np.bool_],
     return np.where(keep, sigma, np.nan), np.where(keep, error, np.inf), np.where(keep, agree, 0)
 
 
-def edge_confidence(sigma: NDArray, error: NDArray, agree: NDArray,
-                    params: DefocusMapParams) -> NDArray[np.float64]:
-    """``c_e = c_precision · c_soft · c_consistency`` at edges (module docstring, stage 5)."""
-    precision = 1.0 / (1.0 + (error / params.precision_px) ** 2)
-    soft = params.ambiguity_blur**2 / (params.ambiguity_blur**2 + np.nan_to_num(sigma) ** 2)
-    return np.where(np.isfinite(sigma), precision * soft * agree, 0.0)
-
-
 def image_statistics(image: NDArray, params: DefocusMapParams) -> tuple[float, float]:
     """``(noise_sigma, gradient_scale)`` of an image: Immerkær's noise estimate and the
     largest gradient magnitude at ``σd`` (Canny's reference, MATLAB's convention). A tiled
@@ -583,8 +584,7 @@ def defocus_map(image: NDArray, params: DefocusMapParams | None = None,
         gradient_scale = g if gradient_scale is None else gradient_scale
     fields = stages.edge_fields(img, params, noise_sigma)
     edges = canny_edges(fields, params, noise_sigma, gradient_scale)
-    sigma, error, agree = combine_scales(fields, edges, params)
-    weight = edge_confidence(sigma, error, agree, params)
+    sigma, _, _ = combine_scales(fields, edges, params)
     # the segment mean and the clean-up weigh every edge alike (seed §3.2): weights that
     # depend on σ (as the confidence does) would pull the mean towards sharp edges
     uniform = np.isfinite(sigma).astype(np.float64)
@@ -605,28 +605,54 @@ def defocus_map(image: NDArray, params: DefocusMapParams | None = None,
         blur = np.clip(blur, 0.0, params.max_blur)
     else:
         blur = found.blur
-    confidence = dense_confidence(weight, segments, found.support, found.spread, found.rings,
+    confidence = dense_confidence(blur, blur_edges, found.support, found.spread, found.rings,
                                   params)
     return DefocusMap(np.asarray(blur, np.float32), blur_edges.astype(np.float32),
                       confidence.astype(np.float32), np.isfinite(blur_edges), segments)
 
 
-def dense_confidence(edge_weight: NDArray, segments: NDArray[np.int32], support: NDArray,
-                     spread: NDArray, rings: NDArray, params: DefocusMapParams) -> NDArray:
-    """Per pixel: its segment's mean edge confidence × support × agreement, halved per ring
-    of fill; 0 where no segment has an edge (stage 5)."""
-    n = int(segments.max()) + 1
-    on_edge = edge_weight > 0
-    count = np.bincount(segments.ravel(), weights=on_edge.ravel().astype(np.float64),
-                        minlength=n)
-    total = np.bincount(segments.ravel(), weights=edge_weight.ravel(), minlength=n)
-    mean_c = np.where(count > 0, total / np.maximum(count, 1.0), 0.0)[segments]
-    supported = support / (support + params.support_edges)
-    agree = 1.0 / (1.0 + (spread / params.agreement_px) ** 2)
-    direct = mean_c * supported * agree
-    # filled segments: the confidence of the segments they were filled from is not kept,
-    # so they take the image's median direct confidence, halved per ring
-    has = rings == 0
-    base = float(np.median(direct[has])) if has.any() else 0.0
-    filled = base * 0.5 ** np.maximum(rings, 0)
-    return np.clip(np.where(has, direct, np.where(rings > 0, filled, 0.0)), 0.0, 1.0)
+def blur_floor(blur: NDArray, rings: NDArray, params: DefocusMapParams) -> float:
+    """The image's blur floor ``s``: the ``floor_percentile`` percentile of the blur over
+    the pixels of segments with edges of their own (0 where there are none). The lowest
+    blur an image shows is, at best, its sharpest texture's own softness (stage 5)."""
+    direct = np.asarray(rings) == 0
+    if not direct.any():
+        return 0.0
+    return float(np.percentile(np.asarray(blur, np.float64)[direct], params.floor_percentile))
+
+
+def dense_confidence(blur: NDArray, blur_edges: NDArray, support: NDArray, spread: NDArray,
+                     rings: NDArray, params: DefocusMapParams) -> NDArray:
+    """Per pixel ``c = 1/(1 + (E/confidence_px)²)`` from an expected error ``E`` (px) of the
+    map's ``blur`` there (stage 5): with ``s`` the image's :func:`blur_floor`,
+
+    ``E² = (b − √(b² − s²))² + (spread_weight·spread)² + support_px2/N + (b − b_local)²``
+
+    - ambiguity: a reading ``b`` could be defocus over texture as soft as ``s`` (``√(b² −
+      s²)``) or defocus over sharp texture (``b``); near the floor (``b ≤ s``: all of ``b``)
+      defocus and soft texture cannot be told apart, far above it the two agree;
+    - agreement: ``spread``, the standard deviation of the edge blurs in the segment;
+    - support: ``N`` edges in the segment (isolated edges: large);
+    - local disagreement: ``b_local``, the edge blur around the pixel (Gaussian of
+      ``local_sigma``, edges only), against the segment's value (a segment that spans two
+      depths, or a boundary misplaced).
+
+    A segment filled from neighbours ``n`` rings away adds ``(fill_px·n)² + s²`` and counts
+    ``N = 1``; where no segment has an edge, ``c = 0``.
+    """
+    b = np.asarray(blur, np.float64)
+    rings = np.asarray(rings)
+    s = blur_floor(b, rings, params)
+    ambiguity = b - np.sqrt(np.maximum(b * b - s * s, 0.0))
+    on = np.isfinite(blur_edges)
+    values = np.where(on, blur_edges, 0.0).astype(np.float64)
+    near = ndimage.gaussian_filter(on.astype(np.float64), params.local_sigma, mode="reflect")
+    local = ndimage.gaussian_filter(values, params.local_sigma, mode="reflect")
+    has_local = near > 1e-3
+    local = np.where(has_local, local / np.where(has_local, near, 1.0), b)
+    n = np.maximum(np.asarray(support, np.float64), 1.0)
+    e2 = (ambiguity**2 + (params.spread_weight * np.asarray(spread, np.float64)) ** 2
+          + params.support_px2 / n + (b - local) ** 2)
+    e2 = np.where(rings > 0, e2 + (params.fill_px * rings) ** 2 + s * s, e2)
+    c = 1.0 / (1.0 + e2 / params.confidence_px**2)
+    return np.clip(np.where(rings >= 0, c, 0.0), 0.0, 1.0)
