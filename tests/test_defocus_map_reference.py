@@ -383,3 +383,43 @@ def test_bad_images_are_value_errors():
         ref.defocus_map(np.zeros((10, 10, 3), np.float32))
     with pytest.raises(ValueError, match="3×3"):
         ref.defocus_map(np.zeros((2, 10), np.float32))
+
+
+def _half_rms(err: np.ndarray, hi: np.ndarray, weight: np.ndarray) -> float:
+    """Weighted RMS of ``err`` over ``hi`` minus that over the rest."""
+    rms = [np.sqrt(np.sum(weight[m] * err[m] ** 2) / max(float(np.sum(weight[m])), 1e-9))
+           for m in (hi, ~hi)]
+    return float(rms[0] - rms[1])
+
+
+@pytest.mark.parametrize("seed", [401, 403])
+def test_the_more_confident_half_has_the_smaller_error_on_a_rendered_scene(seed):
+    """Four planes of real sharp textures, the far plane in focus (the case where the edge
+    confidence of precision · softness ranked errors backwards: blurred planes read well,
+    the in-focus texture reads high). The RMS of the more confident half minus that of the
+    rest must be below zero by more than twice its own standard error, estimated by
+    resampling 16² blocks (errors are correlated within a segment, so pixels are not
+    independent samples). The old confidence gave +0.57 and +0.42 px here."""
+    from kernels.optics import FocusedLens
+    from kernels.render_single import LayeredScene, render_single
+    from pipeline.simulate.scenes import load_texture
+
+    shape = (240, 320)
+    lens = FocusedLens.from_optics(50.0, 1500.0, f_number=2.0, pixel_size_mm=0.0059)
+    textures = [load_texture(name, shape, False)
+                for name in ("brick", "gravel", "grass", "immunohistochemistry")]
+    r = render_single(LayeredScene(shape, planes=4, focus_side="far", seed=seed), textures,
+                      lens)
+    out = ref.defocus_map(r.image)
+    err = (out.blur - r.blur).astype(np.float64)
+    hi = out.confidence > np.median(out.confidence)
+    diff = _half_rms(err, hi, np.ones(shape))
+    block = 16
+    by, bx = shape[0] // block, shape[1] // block
+    rng = np.random.default_rng(0)
+    draws = []
+    for _ in range(200):
+        pick = np.zeros((by, bx))
+        np.add.at(pick, (rng.integers(0, by, by * bx), rng.integers(0, bx, by * bx)), 1)
+        draws.append(_half_rms(err, hi, np.kron(pick, np.ones((block, block)))))
+    assert diff < -2.0 * float(np.std(draws))
