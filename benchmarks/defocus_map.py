@@ -27,8 +27,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy import ndimage
 
 from benchmarks.common import machine_info, machine_line
+from benchmarks.sparsification import FRACTIONS, plot_curves, pooled, sparsification_curve
 from kernels.backends import BACKENDS, BackendSpec, BackendUnavailable, get_backend
 from kernels.defocus_map import reference as ref
 from kernels.defocus_map.metrics import blur_errors
@@ -95,6 +97,19 @@ TUNING_SCENES = (
 )
 
 
+# The confidence's parameters (confidence_px to fill_px) were chosen on TUNING_SCENES and on
+# these three (blurry texture in focus, soft edges, photographs; other seeds and orders), by
+# sparsification curves (RMS of the most confident 25/50/75 % against the whole map).
+CONFIDENCE_TUNING_SCENES = TUNING_SCENES + (
+    BenchScene("tuning blurry", ("gravel", "grass", "astronaut", "immunohistochemistry"),
+               LayeredScene(SHAPE, planes=4, blurry_texture_px=2.0, seed=305), False),
+    BenchScene("tuning soft", ("brick", "coffee", "retina", "gravel"),
+               LayeredScene(SHAPE, planes=4, soft_edge_px=2.0, seed=306), False),
+    BenchScene("tuning photo", ("camera", "grass", "chelsea", "rocket"),
+               LayeredScene(SHAPE, planes=4, focus_side="near", seed=307), False),
+)
+
+
 def render(scene: BenchScene) -> SingleRender:
     textures = [load_texture(name, scene.scene.shape, False) for name in scene.textures]
     return render_single(scene.scene, textures, LENS)
@@ -127,6 +142,54 @@ def ambiguity(bench: BenchScene, render_: SingleRender, params: ref.DefocusMapPa
             "sharp_twin_confidence": float(sharp.confidence[focus].mean())}
 
 
+KEPT = (0.25, 0.5, 0.75, 1.0)  # fractions of the pixels kept, most confident first
+# RMS at KEPT of the same maps ranked by the confidence before it was rewritten (commit
+# c12ac08: per-edge precision · a²/(a² + σ²) · agreement, segment mean × support ×
+# agreement), measured once on SCENES; a record, as SEED_TABLE_1 is
+PREVIOUS_CONFIDENCE = {
+    "sharp textures, focus near": (0.609, 0.471, 0.485, 0.437),
+    "sharp textures, focus far": (0.471, 0.495, 0.570, 0.654),
+    "sharp textures, slanted backdrop": (0.639, 0.603, 0.618, 0.606),
+    "photographs, focus near": (0.642, 0.663, 0.541, 0.475),
+    "photographs, focus far": (0.780, 0.826, 0.960, 1.419),
+    "photographs, slanted backdrop": (0.885, 0.999, 0.972, 0.874),
+    "soft edges (2 px)": (0.966, 1.592, 1.357, 1.205),
+    "blurry texture in focus": (0.997, 0.857, 0.717, 0.817),
+    "strong noise": (1.141, 1.324, 1.352, 1.282),
+    "sharp textures": (0.564, 0.626, 0.598, 0.573),
+    "photographs": (0.795, 0.934, 0.983, 1.000),
+    "soft edges, blurry texture in focus": (0.941, 1.281, 1.080, 1.029),
+    "all scenes": (0.778, 0.827, 0.938, 0.928),
+}
+
+
+def group_of(bench: BenchScene) -> str:
+    """The scene group a sparsification curve is pooled over."""
+    if bench.sharp:
+        return "sharp textures"
+    if bench.name.startswith("photographs"):
+        return "photographs"
+    if bench.scene.soft_edge_px > 0 or bench.scene.blurry_texture_px > 0:
+        return "soft edges, blurry texture in focus"
+    return "strong noise"
+
+
+def ranking(ours: ref.DefocusMap, truth: np.ndarray) -> dict[str, Any]:
+    """Sparsification of the σ map by its confidence: RMS of the most confident 25/50/75/
+    100 % of the pixels and the oracle's (pixels in order of their true error); the mean
+    confidence on the in-focus plane and near plane boundaries (6 px) against the rest."""
+    curve = sparsification_curve(ours.blur, ours.confidence, truth)
+    gy, gx = np.gradient(truth.astype(np.float64))
+    boundary = ndimage.binary_dilation(np.hypot(gx, gy) > 0.05, iterations=6)
+    focus = truth == 0
+    mean = lambda m: float(ours.confidence[m].mean()) if m.any() else float("nan")  # noqa: E731
+    return {"kept": {str(f): curve.at(f) for f in KEPT},
+            "oracle": {str(f): curve.at(f, oracle=True) for f in KEPT},
+            "confidence_in_focus": mean(focus), "confidence_out_of_focus": mean(~focus),
+            "confidence_near_boundaries": mean(boundary),
+            "confidence_off_boundaries": mean(~boundary)}
+
+
 def confidence_ranking(err: np.ndarray, confidence: np.ndarray) -> dict[str, float]:
     """RMS error on the more and the less confident half of the pixels."""
     median = float(np.median(confidence))
@@ -136,8 +199,10 @@ def confidence_ranking(err: np.ndarray, confidence: np.ndarray) -> dict[str, flo
 
 
 def accuracy(params: ref.DefocusMapParams, scenes: tuple[BenchScene, ...],
-             matting: bool) -> list[dict[str, Any]]:
+             matting: bool) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Per-scene rows, and the sparsification curves pooled per scene group."""
     rows = []
+    groups: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
     for bench in scenes:
         r = render(bench)
         ours, wall, cpu = timed(ref.defocus_map, r.image, params)
@@ -149,7 +214,9 @@ def accuracy(params: ref.DefocusMapParams, scenes: tuple[BenchScene, ...],
                      "cpu_seconds": cpu,
                      **confidence_ranking(ours.blur - r.blur, ours.confidence),
                      **ambiguity(bench, r, params, ours)},
+            "group": group_of(bench), "ranking": ranking(ours, r.blur),
         }
+        groups.setdefault(group_of(bench), []).append((ours.blur, ours.confidence, r.blur))
         if matting:
             base, wall, cpu = timed(ref.defocus_map, r.image,
                                     replace(params, propagation="matting"))
@@ -159,7 +226,22 @@ def accuracy(params: ref.DefocusMapParams, scenes: tuple[BenchScene, ...],
         print(f"  {bench.name}: ours {row['ours']['rms']:.3f} px RMS "
               f"({row['ours']['rms_of_range']:.1%} of range)"
               + (f", matting {row['matting']['rms']:.3f} px" if matting else ""), flush=True)
-    return rows
+    return rows, group_curves(groups)
+
+
+def group_curves(groups: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]]
+                 ) -> dict[str, Any]:
+    """Per scene group (and all scenes): the pixels of its scenes as one set, the RMS of
+    the most confident ``KEPT`` fractions, the oracle's, and the curve at ``FRACTIONS``."""
+    out: dict[str, Any] = {}
+    everything = [m for maps in groups.values() for m in maps]
+    for name, maps in {**groups, "all scenes": everything}.items():
+        depth, conf, truth = (np.concatenate([np.ravel(m[i]) for m in maps]) for i in range(3))
+        curve = sparsification_curve(depth, conf, truth)
+        out[name] = {"scenes": len(maps), "kept": {str(f): curve.at(f) for f in KEPT},
+                     "oracle": {str(f): curve.at(f, oracle=True) for f in KEPT},
+                     "curve": pooled(maps, FRACTIONS)}
+    return out
 
 
 def speed(params: ref.DefocusMapParams, repeat: int) -> dict[str, Any]:
@@ -285,16 +367,51 @@ def markdown(results: dict[str, Any]) -> str:
         "pixels; the normalised MSE/MAE clip both maps at the truth's largest σ and divide "
         "by it (as RTF results are reported).",
         "",
-        "Confidence against error (ours): RMS on the more confident half of the pixels, and "
-        "on the rest.",
+        "## Confidence: sparsification of the σ map",
         "",
-        "| scene | RMS, confident half | RMS, other half |",
-        "| --- | --- | --- |",
+        "σ RMS (px) of the most confident 25 / 50 / 75 / 100 % of the pixels (the confidence "
+        "ranks them), and the oracle's (pixels in order of their true error, the best any "
+        "confidence could do with the same map). A confidence that ranks the errors gives a "
+        "curve that starts low and rises; `benchmarks/defocus_map_sparsification.png` "
+        "draws the group curves. Groups pool their scenes' pixels (so confidence is also "
+        "compared across scenes).",
+        "",
+        "| scene group | scenes | 25 % | 50 % | 75 % | 100 % | oracle 25 % | oracle 50 % "
+        "| oracle 75 % | previous confidence 25 / 50 / 75 % |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
+    f3 = lambda v: "–" if v is None else f"{v:.3f}"  # noqa: E731
+
+    def previous(name: str) -> str:
+        old = PREVIOUS_CONFIDENCE.get(name)
+        return " / ".join(f"{v:.3f}" for v in old[:3]) if old else "–"
+
+    for name, g in results["sparsification"].items():
+        k, o = g["kept"], g["oracle"]
+        lines.append(f"| {name} | {g['scenes']} | " + " | ".join(f3(k[str(f)]) for f in KEPT)
+                     + " | " + " | ".join(f3(o[str(f)]) for f in KEPT[:3])
+                     + f" | {previous(name)} |")
+    lines += ["", "'Previous confidence': the same maps ranked by the confidence of commit "
+                  "c12ac08 (per-edge precision × softness `a²/(a² + σ²)` × agreement), "
+                  "measured once (`PREVIOUS_CONFIDENCE` in the benchmark)."]
+    lines += ["", "Per scene (RMS, confident half and the rest as before; mean confidence on "
+                  "the in-focus plane and off it, within 6 px of a plane boundary and away):",
+              "", "| scene | 25 % | 50 % | 75 % | 100 % | oracle 25 % | oracle 50 % "
+                  "| previous 25 / 50 / 75 % "
+                  "| RMS, confident half | RMS, other half | conf. in focus | out of focus "
+                  "| near boundaries | away |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- "
+              "| --- |"]
     for row in results["accuracy"]:
-        e = row["ours"]
-        lines.append(f"| {row['scene']} | {e['rms_confident_half']:.3f} "
-                     f"| {e['rms_other_half']:.3f} |")
+        e, q = row["ours"], row["ranking"]
+        k, o = q["kept"], q["oracle"]
+        lines.append(f"| {row['scene']} | " + " | ".join(f3(k[str(f)]) for f in KEPT)
+                     + f" | {f3(o['0.25'])} | {f3(o['0.5'])} | {previous(row['scene'])} "
+                     f"| {e['rms_confident_half']:.3f} "
+                     f"| {e['rms_other_half']:.3f} | {q['confidence_in_focus']:.2f} "
+                     f"| {q['confidence_out_of_focus']:.2f} "
+                     f"| {q['confidence_near_boundaries']:.2f} "
+                     f"| {q['confidence_off_boundaries']:.2f} |")
     amb = next((r for r in results["accuracy"] if "in_focus_confidence" in r["ours"]), None)
     if amb:
         e = amb["ours"]
@@ -337,26 +454,45 @@ def markdown(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def plot_sparsification(sparse: dict[str, Any], out: Path) -> Path:
+    """One panel per scene group: the confidence's curve and its oracle, and the previous
+    confidence at ``KEPT`` (``PREVIOUS_CONFIDENCE``; no oracle drawn for it)."""
+    panels: dict[str, dict[str, dict[str, Any]]] = {}
+    for name, g in sparse.items():
+        curves = {"confidence": g["curve"]}
+        if name in PREVIOUS_CONFIDENCE:
+            curves["previous confidence (c12ac08)"] = {
+                "fractions": list(KEPT), "rms": list(PREVIOUS_CONFIDENCE[name]),
+                "oracle": [None] * len(KEPT)}
+        panels[f"{name} ({g['scenes']})"] = curves
+    return plot_curves(panels, out, "σ RMS (px) of the pixels kept",
+                       "Defocus map (seed 001): sparsification by its confidence, held-out "
+                       "scenes")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true",
                         help="two scenes, no matting accuracy, one timing run")
     parser.add_argument("--out", type=Path, default=HERE / "DEFOCUS_MAP.md")
+    parser.add_argument("--plot", type=Path, default=HERE / "defocus_map_sparsification.png")
     args = parser.parse_args()
     params = ref.DefocusMapParams()
     scenes = SCENES[:2] if args.quick else SCENES
     repeat = 1 if args.quick else 3
     print("accuracy", flush=True)
-    acc = accuracy(params, scenes, matting=not args.quick)
+    acc, sparse = accuracy(params, scenes, matting=not args.quick)
     print("speed", flush=True)
     spd = speed(params, repeat)
     print("tiling", flush=True)
     til = tiling(params, (0, 32) if args.quick else (0, 32, 96))
     results = {"machine": machine_info(), "repeat": repeat, "params": asdict(params),
-               "accuracy": acc, "speed": spd, "tiling": til}
+               "accuracy": acc, "sparsification": sparse, "speed": spd, "tiling": til}
     (HERE / "results").mkdir(exist_ok=True)
     (HERE / "results" / "defocus_map.json").write_text(json.dumps(results, indent=1))
     args.out.write_text(markdown(results))
+    plot_sparsification(sparse, args.plot)
+    print(f"wrote {args.plot}")
     print(f"wrote {args.out}")
 
 
