@@ -11,6 +11,8 @@ from pathlib import Path
 
 import click
 
+from pipeline.errors import InputError
+
 
 @click.command(name="eval")
 @click.argument("store", type=click.Path(path_type=Path))
@@ -34,10 +36,17 @@ def evaluate(store: Path, gt: Path, name: str, plot: Path | None) -> None:
 
     if plot is not None:
         check_output_file(plot, outside=store)
+        if plot.resolve() == gt.resolve():
+            raise InputError("--plot", f"{plot} is the ground truth --gt; write the plot "
+                                       "elsewhere (inputs are only read)")
     group = open_store(store)
-    crop = require_array(group, name).attrs.get("dfd", {}).get("crop")
+    arr = require_array(group, name)
+    if arr.ndim != 2:
+        raise InputError("--array", f"{name} is {arr.ndim}-D {tuple(arr.shape)}; eval scores "
+                                    "one 2-D map (depth, blur, disparity, ...)")
+    crop = arr.attrs.get("dfd", {}).get("crop")
     estimate = np.asarray(read_array(group, name), dtype=np.float64)
-    truth = load_ground_truth(gt, estimate.shape, crop)
+    truth = load_ground_truth(gt, estimate.shape, crop, what=name)
     metrics = depth_metrics(estimate, truth)
     metrics["unit"] = array_unit(group, name)
     if name.split("/")[-1] == "blur":

@@ -69,14 +69,25 @@ def _resolve(kind: str, name_or_path: str, option: str) -> Path:
     return preset
 
 
+MAX_TOML_BYTES = 1 << 20  # a config, preset or descriptor is a few kB; /dev/zero is not one
+
+
 def read_toml(path: Path) -> dict[str, Any]:
     try:
         with open(path, "rb") as f:
-            return tomllib.load(f)
-    except tomllib.TOMLDecodeError as e:
-        raise InputError(str(path), f"not valid TOML ({e})") from None
+            data = f.read(MAX_TOML_BYTES + 1)
+    except IsADirectoryError:
+        raise InputError(str(path), "is a directory, not a TOML file") from None
     except OSError as e:
         raise InputError(str(path), f"cannot read ({e.strerror})") from None
+    if len(data) > MAX_TOML_BYTES:
+        raise InputError(str(path), f"larger than {MAX_TOML_BYTES >> 20} MiB; not a TOML file")
+    try:
+        return tomllib.loads(data.decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise InputError(str(path), f"not valid TOML (not UTF-8 text: byte {e.start})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise InputError(str(path), f"not valid TOML ({e})") from None
 
 
 def load_optics_preset(name_or_path: str, option: str = "--optics") -> dict[str, Any]:

@@ -121,9 +121,51 @@ def read_metrics(out: Path) -> dict[str, Any]:
         return {}
     try:
         metrics = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
+    except (OSError, ValueError):  # unreadable, not JSON, not UTF-8
         return {}
-    return metrics if metrics.get("format") == FORMAT else {}
+    if not isinstance(metrics, dict) or metrics.get("format") != FORMAT:
+        return {}
+    # A hand-edited or damaged record counts as none, rather than crashing the report.
+    for key in ("steps", "last_run"):
+        if not isinstance(metrics.get(key, {}), dict):
+            return {}
+    if not all(isinstance(v, dict) for v in metrics.get("steps", {}).values()):
+        return {}
+    if not isinstance(metrics.get("eval"), dict | None):
+        return {}
+    return metrics
+
+
+def is_run_folder(out: Path) -> bool:
+    """Whether ``out`` is a folder a ``dfd run`` wrote (its lock, or its log and metrics)."""
+    return (out / LOCK).is_file() or ((out / LOG).is_file() and (out / METRICS).is_file())
+
+
+def check_run_folder(desc: Descriptor, out: Path, where: str = "--out") -> None:
+    """``--out`` must be absent, an empty folder or a folder an earlier ``dfd run`` wrote;
+    never a file, a symbolic link, a store, the dump (or a folder around or inside it), nor
+    any other folder of the user's. Checked before anything is written."""
+    if out.is_symlink():
+        raise InputError(where, f"{out} is a symbolic link; give the real path of the run "
+                                "folder")
+    parent = out
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if parent.exists() and not parent.is_dir():
+        raise InputError(where, f"{parent} is a file, not a folder"
+                                + ("" if parent == out else f" (in {out})"))
+    if desc.dump is not None:
+        real, dump = out.resolve(), Path(desc.dump).resolve()
+        if real == dump or real.is_relative_to(dump) or dump.is_relative_to(real):
+            raise InputError(where, f"{out} is, holds or lies inside the dump {desc.dump}; "
+                                    "write the run elsewhere (inputs are only read)")
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    if (out / "zarr.json").exists():
+        raise InputError(where, f"{out} is a store, not a run folder; give another folder")
+    if not is_run_folder(out):
+        raise InputError(where, f"{out} exists and is not a `dfd run` folder (no {LOG}, "
+                                f"{METRICS}); give a new or empty folder")
 
 
 def write_metrics(out: Path, metrics: dict[str, Any]) -> None:
@@ -365,6 +407,7 @@ def drop_stale(plan: RunPlan, metrics: dict[str, Any], log: RunLog) -> None:
 
 def dry_run(desc: Descriptor, out: Path) -> list[tuple[str, str | None]]:
     """``(step, why it would run)`` for each step; ``None``: up to date."""
+    check_run_folder(desc, Path(out))
     plan = plan_run(desc, out)
     recorded = read_metrics(out).get("steps", {})
     group = open_output_store(plan)
@@ -389,6 +432,7 @@ def run_dataset(desc: Descriptor, out: str | Path, force: bool = False, quiet: b
                 verbose: bool = False) -> dict[str, Any]:
     """Run the steps of ``desc`` into ``out`` that changed (all with ``force``)."""
     out = Path(out)
+    check_run_folder(desc, out)
     plan = plan_run(desc, out)  # every descriptor error surfaces here, before any writing
     out.mkdir(parents=True, exist_ok=True)
     with folder_lock(out):

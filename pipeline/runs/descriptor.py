@@ -231,6 +231,8 @@ def load_descriptor(path: str | Path, settings: Sequence[str] = (),
     descriptor's own sections, ``--set``, then ``DFD_BACKEND`` (as for every command).
     """
     path = Path(path)
+    if path.is_dir():
+        raise InputError(str(path), "is a directory; give a descriptor file (NAME.toml)")
     if not path.is_file():
         raise InputError(str(path), "descriptor not found")
     raw = read_toml(path)

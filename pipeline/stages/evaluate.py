@@ -14,7 +14,8 @@ from pipeline.errors import InputError
 
 
 def load_ground_truth(path: str | Path, shape: tuple[int, int],
-                      crop: tuple[int, int] | None = None) -> NDArray[np.float64]:
+                      crop: tuple[int, int] | None = None,
+                      what: str = "depth") -> NDArray[np.float64]:
     """A ``.npy`` ground truth of ``shape``; one of the full frame is cut to ``shape`` at
     ``crop`` (``[y0, x0]``, recorded by ``dfd register`` in the provenance of later arrays)."""
     path = Path(path)
@@ -40,7 +41,7 @@ def load_ground_truth(path: str | Path, shape: tuple[int, int],
         if gt.shape[0] >= y0 + shape[0] and gt.shape[1] >= x0 + shape[1]:
             gt = gt[y0 : y0 + shape[0], x0 : x0 + shape[1]]
     if gt.shape[:2] != tuple(shape):
-        raise InputError(str(path), f"shape {gt.shape} does not match depth {tuple(shape)}")
+        raise InputError(str(path), f"shape {gt.shape} does not match {what} {tuple(shape)}")
     return gt.astype(np.float64)
 
 

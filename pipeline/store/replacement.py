@@ -159,6 +159,12 @@ class FolderWriter:
     def __init__(self, target: Path, kind: FolderKind, overwrite: bool, command: str,
                  inputs: Sequence[Path] = ()) -> None:
         self.target, self.kind, self.command = Path(os.path.abspath(target)), kind, command
+        parent = self.target.parent
+        while not parent.exists() and parent != parent.parent:
+            parent = parent.parent
+        if not parent.is_dir():
+            raise InputError(str(target), f"{parent} is a file, not a folder; nothing was "
+                                          "written")
         check_place(Path(target), kind, inputs)
         recover(self.target, kind)
         check_target(Path(target), kind, overwrite, inputs)
