@@ -21,6 +21,7 @@ from pipeline.errors import InputError
 SINGLE_ONLY = ("planes", "sigma_max", "focus_side", "soft_edge", "blurry_texture", "slanted")
 STRUCTURED_ONLY = ("phases", "period", "duty", "orientation", "projector_focus", "aperture",
                    "psf", "camera_focus", "calibration_depths", "no_flat", "no_dark")
+MAX_PIXELS = 1 << 28  # per rendered image: 16384², beyond what fits a frame stack in memory
 VIEWS_ONLY = ("baseline", "coc_px", "focus_mm", "zero_disparity")
 
 
@@ -112,6 +113,11 @@ def simulate(out: Path, kind: str, size: str, depth_range: tuple[float, float] |
         width, height = (int(v) for v in size.lower().split("x"))
     except ValueError:
         raise InputError("--size", f"expected WIDTHxHEIGHT, got {size!r}") from None
+    if width * height > MAX_PIXELS * max(1, kw["mosaic"]) ** 2:
+        raise InputError("--size", f"{width}x{height} is more than {MAX_PIXELS:,} pixels to "
+                                   "render (--mosaic N renders N² times fewer)")
+    if kw["seed"] < 0:
+        raise InputError("--seed", f"must be >= 0, got {kw['seed']}")
     single = {k: kw.pop(k) for k in SINGLE_ONLY}
     structured = {k: kw.pop(k) for k in STRUCTURED_ONLY}
     scene = kw.pop("scene")

@@ -109,6 +109,11 @@ class StereoMethod:
                                          f"{manifest.sweep_kind!r} acquisition")
         _, h, w = context.shape
         d_range = config.stereo.disparity_range or default_disparity_range(manifest, w)
+        if max(abs(d_range[0]), abs(d_range[1])) >= w:
+            where = (config.source_of("stereo", "disparity_range")
+                     if config.stereo.disparity_range else "disparity_range_px (the manifest)")
+            raise InputError(where, f"{list(d_range)} px reaches beyond the image, {w} px "
+                                    f"wide: disparities must lie within ±{w - 1} px")
         groups = manifest.groups
         frames_of = tuple(tuple(manifest.frame_of(g, v) for v in VIEW_NAMES) for g in groups)
         names = ["disparity", "confidence"] + (["depth"] if manifest.stereo else [])

@@ -64,8 +64,8 @@ def _validate(spec: SingleImageSpec) -> None:
     if spec.dtype not in ("uint8", "uint16"):
         raise InputError("--dtype", "must be uint8 or uint16")
     for name in ("sigma_max", "soft_edge", "blurry_texture", "read_noise", "full_well"):
-        if not getattr(spec, name) >= 0:
-            raise InputError(f"--{name.replace('_', '-')}", "must be >= 0")
+        if not 0 <= getattr(spec, name) < float("inf"):
+            raise InputError(f"--{name.replace('_', '-')}", "must be a finite number >= 0")
     for name in spec.textures():
         if name not in TEXTURES and not Path(name).is_file():
             raise InputError("--texture", f"unknown texture {name!r} (known: "

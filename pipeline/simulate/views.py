@@ -64,6 +64,16 @@ def _validate(spec: ViewsSpec) -> None:
             raise InputError(f"--{name.replace('_', '-')}", "must be >= 0")
     if not spec.coc_px > 0:
         raise InputError("--coc-px", "must be > 0")
+    if spec.baseline_mm is not None and not 0 < spec.baseline_mm < float("inf"):
+        raise InputError("--baseline", f"must be a finite distance > 0 mm, got "
+                                       f"{spec.baseline_mm}")
+    for f in spec.focus_mm:
+        if not f > 0:  # inf: focused at infinity
+            raise InputError("--focus", f"must be a distance > 0 mm, got {f}")
+    if not abs(spec.zero_disparity_px) < spec.width:
+        raise InputError("--zero-disparity", f"must be a finite shift within ±{spec.width} "
+                                             f"px (the image width), got "
+                                             f"{spec.zero_disparity_px}")
 
 
 def simulate_views(spec: ViewsSpec, out: str | Path, overwrite: bool = False,
@@ -78,12 +88,23 @@ def simulate_views(spec: ViewsSpec, out: str | Path, overwrite: bool = False,
     near, far = spec.depth_range or preset.get("depth_range_mm", (None, None))
     if near is None or not near < far:
         raise InputError("--depth-range", "a views scene needs near < far (mm)")
+    if not 0 < near < far < float("inf"):
+        raise InputError("--depth-range", f"needs finite distances 0 < near < far, got "
+                                          f"{near} {far} mm")
+    if not 0.9 * far > 1.05 * near:  # the objects' bands, :func:`_object_bands`
+        raise InputError("--depth-range" if spec.depth_range else f"--optics {spec.optics}",
+                         f"{near}-{far} mm is too shallow for a views scene: far must "
+                         "exceed 1.17 × near")
     baseline = (spec.baseline_mm if spec.baseline_mm is not None
                 else float(preset.get("stereo", {}).get("baseline_mm", 15.0)))
     if not baseline > 0:
         raise InputError("--baseline", f"must be > 0 mm, got {baseline}")
     with optics_errors():
         lens = ThinLens(o["focal_length_mm"], o["lens_radius_mm"], o["rho_px_per_mm"] / scale)
+        for f in spec.focus_mm:
+            if f <= lens.focal_length_mm:
+                raise InputError("--focus", f"{f} mm is not beyond the focal length "
+                                            f"{lens.focal_length_mm} mm; nothing focuses there")
         focus = list(spec.focus_mm) or [s.focus_distance_mm for s in plan_focus_settings(
             lens, near, far, spec.coc_px * pixel).settings]
     focal_px = float(o["focal_length_mm"]) / pixel
@@ -110,7 +131,9 @@ def simulate_views(spec: ViewsSpec, out: str | Path, overwrite: bool = False,
             "format": "dfd-acquisition/1", "sweep": "views", "frames": frames,
             "stereo": {"baseline_mm": baseline, "focal_length_px": focal_px},
             "disparity_range_px": [float(np.floor(d[0])) - 1, float(np.ceil(d[1])) + 1],
-            "groups": [{"id": g, "focus_distance_mm": f} for g, f in enumerate(focus)],
+            # a group focused at infinity: null, as `dfd plan` writes it (JSON has no inf)
+            "groups": [{"id": g, "focus_distance_mm": f if np.isfinite(f) else None}
+                       for g, f in enumerate(focus)],
             "optics": {**o, "pixel_size_mm": pixel, "rho_px_per_mm": lens.rho_px_per_mm},
             "depth_range_mm": [near, far],
             "simulated": {"kind": "views", "textures": names, "seed": spec.seed,

@@ -508,10 +508,26 @@ class ViewsManifest(Manifest):
                                   False)
             m["disparity_range_px"] = list(d_range)
         focus = []
-        for k, entry in enumerate(m.get("groups", [])):
-            if not isinstance(entry, dict) or not isinstance(entry.get("id"), int):
+        entries = m.get("groups", [])
+        if not isinstance(entries, list):
+            raise InputError(f"{where}: groups", "must be a list of {\"id\": G, "
+                                                 "\"focus_distance_mm\": MM} objects")
+        known = sorted({g for _, g in views})
+        seen: set[int] = set()
+        for k, entry in enumerate(entries):
+            if not isinstance(entry, dict) or isinstance(entry.get("id"), bool) \
+                    or not isinstance(entry.get("id"), int):
                 raise InputError(f"{where}: groups[{k}].id", "must be an integer group id")
-            if "focus_distance_mm" in entry:
+            if entry["id"] not in known:
+                raise InputError(f"{where}: groups[{k}].id", f"no frame is of group "
+                                 f"{entry['id']} (the frames' groups: "
+                                 f"{', '.join(map(str, known))})")
+            if entry["id"] in seen:
+                raise InputError(f"{where}: groups[{k}].id", f"group {entry['id']} is listed "
+                                                             "twice")
+            seen.add(entry["id"])
+            # null: focused at infinity (as `dfd plan` writes it); nothing to check
+            if entry.get("focus_distance_mm", None) is not None:
                 focus.append((entry["id"], number(entry["focus_distance_mm"],
                                                   f"{where}: groups[{k}].focus_distance_mm",
                                                   positive=True)))
