@@ -61,7 +61,7 @@ def depth(store: Path, method: str | None, frame: str | None, k: int | None,
     config = cli_config(config_file, settings, [
         ("depth", "method", "--method", method), ("depth", "k", "--k", k),
         ("defocus_map", "frame", "--frame",
-         int(frame) if frame is not None and frame.isdigit() else frame),
+         int(frame) if frame is not None and frame.isascii() and frame.isdigit() else frame),
         ("depth", "backend", "--backend", backend),
         ("depth", "depth_range", "--depth-range", depth_range),
         ("depth", "blur_slope", "--blur-slope", blur_slope),

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import click
 
@@ -20,6 +22,22 @@ def _distance(value: str, option: str) -> float:
     if math.isnan(out) or out <= 0:
         raise InputError(option, f"must be a positive distance in mm, got {value!r}")
     return out
+
+
+# The physics names its fields; the user typed options.
+_OPTIONS = {"near_mm": "--near", "far_mm": "--far", "coc_px": "--coc-px", "coc_um": "--coc-um",
+            "coc": "--coc-px/--coc-um", "overlap": "--overlap", "optics.f_number": "--f-number"}
+
+
+@contextmanager
+def _as_options() -> Iterator[None]:
+    try:
+        yield
+    except InputError as e:
+        option = _OPTIONS.get(e.where)
+        if option is None:
+            raise
+        raise InputError(f"{option} ({e.where})", e.message) from None
 
 
 @click.command()
@@ -53,7 +71,7 @@ def plan(near: str, far: str, optics: str, coc_px: float | None, coc_um: float |
     if not lo < hi:
         raise InputError("--near/--far", f"near ({lo} mm) must be less than far ({hi} mm)")
     o = load_optics_preset(optics).get("optics", {})
-    with optics_errors():
+    with _as_options(), optics_errors():
         try:
             lens = ThinLens(o["focal_length_mm"], o["lens_radius_mm"], o["rho_px_per_mm"])
         except KeyError as e:
@@ -63,7 +81,10 @@ def plan(near: str, far: str, optics: str, coc_px: float | None, coc_um: float |
         coc = circle_of_confusion_mm(2.0 if coc_px is None and coc_um is None else coc_px,
                                      coc_um, o.get("pixel_size_mm"))
         focus = plan_focus_settings(lens, lo, hi, coc, overlap)
-        sweeps = plan_dfd_sweeps(lens, (lo, hi)) if math.isfinite(hi) else ()
+        # beyond where 1/D vanishes beside 1/F in floating point, far is infinity: no sweep
+        # ends there (as for --far inf)
+        at_infinity = 1.0 / lens.focal_length_mm - 1.0 / hi == 1.0 / lens.focal_length_mm
+        sweeps = plan_dfd_sweeps(lens, (lo, hi)) if not at_infinity else ()
     out = focus.as_dict()
     out["dfd_sweeps"] = [s.as_dict() for s in sweeps]
     click.echo(json.dumps(out))

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -405,7 +406,25 @@ class SingleManifest(Manifest):
                      for k in cls.LENS_FIELDS if k in raw}
             raw.update(given)
             optics = Optics.parse(raw, where)
-            lens = cls._lens(given, where, side)
+            try:
+                lens = cls._lens(given, where, side)
+            except InputError as e:  # name the manifest, as every other field does
+                if e.where.startswith(f"{where}: "):
+                    raise
+                raise InputError(f"{where}: {e.where}", e.message) from None
+        if "depth_range_mm" in m:
+            lo, hi = value_range(m["depth_range_mm"], f"{where}: depth_range_mm", True)
+            focus = lens.focus_distance_mm if lens is not None else None
+            if focus is not None and side == "far" and lo < focus * (1 - 1e-9):
+                raise InputError(f"{where}: depth_range_mm",
+                                 f"[{lo:g}, {hi:g}] mm reaches nearer than the focus distance "
+                                 f"{focus:g} mm, but focus_side \"far\" puts everything at "
+                                 "or beyond it")
+            if focus is not None and side == "near" and hi > focus * (1 + 1e-9):
+                raise InputError(f"{where}: depth_range_mm",
+                                 f"[{lo:g}, {hi:g}] mm reaches beyond the focus distance "
+                                 f"{focus:g} mm, but focus_side \"near\" puts everything at "
+                                 "or before it")
         return cls(files, optics, m, lens, side)
 
     @staticmethod
@@ -635,6 +654,19 @@ class StructuredManifest(Manifest):
                 raise InputError(f"{where}: {key}", "must be the name of an image file")
             images[key] = m.get(key)
         calibration = cls._calibration(m.get("calibration"), pattern, where)
+        # flat (projector lit) and dark (projector off) are their own images: one file for
+        # both, or a stripe or calibration frame as either, leaves nothing to normalise by
+        named = {os.path.normpath(f): f"frames[{k}].file" for k, f in enumerate(files)}
+        named.update({os.path.normpath(c.file): f"calibration[{k}].file"
+                      for k, c in enumerate(calibration)})
+        for key in ("flat", "dark"):
+            if images[key] is None:
+                continue
+            other = named.get(os.path.normpath(images[key]))
+            if other is not None:
+                raise InputError(f"{where}: {key}", f"{images[key]} is also {other}; the {key} "
+                                                    "frame must be an image of its own")
+            named[os.path.normpath(images[key])] = key
         rng = None
         if "depth_range_mm" in m:
             rng = value_range(m["depth_range_mm"], f"{where}: depth_range_mm", True)
