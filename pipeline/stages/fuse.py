@@ -68,12 +68,6 @@ def run_fuse(stores: list[Path], out: Path, method: str = "confidence",
         raise InputError("--method", f"must be one of {', '.join(METHODS)}, got {method!r}")
     if len(stores) < 2:
         raise InputError("STORE", "give at least two stores to fuse")
-    seen: dict[Path, Path] = {}
-    for s in stores:
-        real = Path(s).resolve()
-        if real in seen:
-            raise InputError(str(s), f"is the store {seen[real]} again; give each store once")
-        seen[real] = Path(s)
     groups = [st.open_store(s) for s in stores]
     manifests = [st.stack_manifest(g) for g in groups]
     depths, confidences, frames = [], [], []
