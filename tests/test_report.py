@@ -109,6 +109,31 @@ def test_a_changed_descriptor_shows_as_changed(report, tmp_path):
         (out / "report" / "tiny.html").read_text()
 
 
+@pytest.mark.parametrize("own", ["index.html", "SUMMARY.md", "report/notes.txt"])
+def test_a_folder_of_the_users_is_never_written_into(report, tmp_path, own):
+    datasets = tmp_path / "datasets"
+    datasets.mkdir()
+    (datasets / "tiny.toml").write_text(RECIPE)
+    out = tmp_path / "out"
+    shutil.copytree(report / "tiny", out / "tiny")
+    (out / own).parent.mkdir(parents=True, exist_ok=True)
+    (out / own).write_text("the user's own file\n")
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    assert run_cli("report", "--datasets", datasets, "--out", out) == 2
+    assert (out / own).read_text() == "the user's own file\n"
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+
+
+def test_a_report_replaces_its_own_earlier_report(report, tmp_path):
+    datasets = tmp_path / "datasets"
+    datasets.mkdir()
+    (datasets / "tiny.toml").write_text(RECIPE)
+    out = tmp_path / "out"
+    shutil.copytree(report, out)
+    write_report(datasets, out)
+    assert "tiny" in (out / "index.html").read_text()
+
+
 def test_last_runs_says_when_nothing_was_done(report, tmp_path):
     datasets = tmp_path / "datasets"
     datasets.mkdir()

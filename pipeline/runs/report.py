@@ -28,6 +28,7 @@ from pipeline.errors import InputError
 from pipeline.runs.dataset import LOG, METRICS, dry_run, read_metrics
 from pipeline.runs.descriptor import Descriptor, load_descriptor
 from pipeline.runs.plan import EXPORT_DIR, STORE
+from pipeline.store.atomic import write_atomic
 
 LARGE = "large"  # datasets/large/*.toml: listed, but not in `make datasets`
 PAGES = "report"
@@ -234,9 +235,14 @@ padding:12px 16px;border-radius:6px;box-shadow:0 1px 3px #0002}dt{color:#5a6475}
 """
 
 
+HTML_MARK = "<meta name='generator' content='dfd report'>"
+MD_MARK = "by `make report`; the page is"
+REPORT_MARK = ".dfd-report"  # in report/: the folder of pages and thumbnails is ours
+
+
 def page(title: str, body: str) -> str:
     return ("<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'>"
-            "<meta name='viewport' content='width=device-width,initial-scale=1'>"
+            f"{HTML_MARK}<meta name='viewport' content='width=device-width,initial-scale=1'>"
             f"<link rel='icon' href='data:,'><title>{esc(title)}</title>"
             f"<style>{CSS}</style></head><body>\n{body}\n</body></html>\n")
 
@@ -374,17 +380,40 @@ def summary_markdown(entries: list[Entry], thumbs: dict[str, dict[str, str]],
 
 def write_report(datasets: Path, out: Path) -> Path:
     """Write the report of the runs under ``out`` for the descriptors in ``datasets``."""
+    check_report_folder(out)
     entries = collect(datasets, out)
     generated = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
     (out / PAGES).mkdir(parents=True, exist_ok=True)
+    (out / PAGES / REPORT_MARK).touch()
     thumbs = {e.stem: make_thumbs(e, out) for e in entries}
     for e in entries:
-        (out / PAGES / f"{e.stem}.html").write_text(dataset_page(e), encoding="utf-8")
-    (out / "SUMMARY.md").write_text(summary_markdown(entries, thumbs, generated),
-                                    encoding="utf-8")
+        write_atomic(out / PAGES / f"{e.stem}.html", dataset_page(e))
+    write_atomic(out / "SUMMARY.md", summary_markdown(entries, thumbs, generated))
     index = out / "index.html"
-    index.write_text(index_page(entries, thumbs, generated), encoding="utf-8")
+    write_atomic(index, index_page(entries, thumbs, generated))
     return index
+
+
+def check_report_folder(out: Path) -> None:
+    """Refuse, before writing anything, an ``out`` whose ``index.html``, ``SUMMARY.md`` or
+    ``report/`` exist and are not an earlier report's (the user's own files are never
+    replaced)."""
+    def ours(path: Path, mark: str) -> bool:
+        try:
+            return path.is_file() and mark in path.read_text(encoding="utf-8",
+                                                             errors="replace")[:4096]
+        except OSError:
+            return False
+
+    for path, mark in ((out / "index.html", HTML_MARK), (out / "SUMMARY.md", MD_MARK)):
+        if (path.exists() or path.is_symlink()) and not ours(path, mark):
+            raise InputError("--out", f"{path} exists and was not written by dfd report; "
+                                      "nothing was written")
+    pages = out / PAGES
+    if (pages.exists() or pages.is_symlink()) and not (
+            pages.is_dir() and not pages.is_symlink() and (pages / REPORT_MARK).is_file()):
+        raise InputError("--out", f"{pages} exists and was not written by dfd report; "
+                                  "nothing was written")
 
 
 def last_runs(datasets: Path, out: Path, default_set_only: bool = True) -> str:
