@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import zarr
 
 from tests.conftest import manifest, run_cli, write_manifest
 
@@ -320,3 +321,14 @@ def test_a_disparity_range_beyond_the_image_is_refused(edited, tmp_path):
 def test_frame_takes_ascii_digits(capsys, stores, frame):
     _fails(capsys, "depth", "-q", stores["stack"], "--method", "defocus-map", "--frame", frame,
            needles=("--frame",))
+
+
+def test_a_frame_for_a_method_that_uses_the_whole_stack_is_refused(small_dump, tmp_path, capsys):
+    """``--frame`` selects defocus-map's frame; with geometric it used to be ignored (exit 0)."""
+    from pipeline.store.ingest import ingest
+
+    store = ingest(small_dump, tmp_path / "s.zarr", quiet=True)
+    assert run_cli("depth", "-q", store, "--method", "geometric", "--frame", "2") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--frame" in err[0] and "geometric" in err[0]
+    assert "depth" not in zarr.open_group(store, mode="r")

@@ -148,6 +148,10 @@ def _run_depth(store: Path, config: PipelineConfig, resume: bool, quiet: bool
     name = config.depth.method
     method = get_method(manifest.default_method(config.depth.blur_slope)
                         if name == "auto" else name)
+    if config.defocus_map.frame is not None and method.name != "defocus-map":
+        raise InputError(config.source_of("defocus_map", "frame"),
+                         f"selects the frame of --method defocus-map; {method.name} uses the "
+                         "whole stack (leave it out)")
     plan = method.plan(StackContext(frames, manifest), config, backend)
     grid_info = input_provenance(group, source)
 
