@@ -332,3 +332,13 @@ def test_a_frame_for_a_method_that_uses_the_whole_stack_is_refused(small_dump, t
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--frame" in err[0] and "geometric" in err[0]
     assert "depth" not in zarr.open_group(store, mode="r")
+
+
+def test_stripes_wider_than_the_frames_are_refused_naming_the_period(edited, tmp_path,
+                                                                      capsys):
+    """A period no image can hold two of: refused at `dfd depth`, naming projector.period_px
+    (it failed later, at the calibration, without naming the field)."""
+    dump = edited("structured-light", _set("projector", "period_px", 60.0))
+    store = tmp_path / "sl.zarr"
+    assert run_cli("ingest", "-q", dump, store) == 0  # 60 px is a valid period in itself
+    _fails(capsys, "depth", "-q", store, needles=("projector.period_px", "96 px"))

@@ -120,6 +120,12 @@ class StructuredLightMethod:
                                               f"{list(working)}")
         fit = get_backend(backend).fit_stripes
         _, h, w = context.shape
+        for orientation in set(manifest.orientations) | {pattern.orientation}:
+            across = w if orientation == "vertical" else h
+            if 2 * pattern.period_px > across:
+                raise InputError("projector.period_px", f"{pattern.period_px:g} px, but the "
+                                 f"frames are {across} px across {orientation} stripes: at "
+                                 "least two periods must fit")
 
         box = _crop_box((h, w), section.plan_crop)
         origin = (box[0].start, box[1].start)
