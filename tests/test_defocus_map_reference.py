@@ -243,8 +243,9 @@ def test_segments_with_too_few_edges_are_filled_from_neighbours():
     values[0, 3], values[1, 4], values[2, 5] = 4.0, 4.0, 4.0  # segment 1: three, mean 4
     values[3, 8] = 7.0  # segment 2: one stray edge
     weights = np.isfinite(values).astype(float)
-    # float32 output of float64 means of small integers: exact up to float32 rounding
-    tol = dict(rtol=1e-6, atol=0)
+    # float32 output of float64 means of small integers (2, 4, 7: nonzero, so a relative
+    # bound says it all): equal to a few float32 ulps
+    tol = dict(rtol=8 * float(np.finfo(np.float32).eps))
     out = propagate_by_segments(values, weights, seg, min_support=2)
     np.testing.assert_allclose(out.blur[:, :3], 2.0, **tol)
     np.testing.assert_allclose(out.blur[:, 6:], 4.0, **tol)  # its only neighbour's mean
