@@ -19,8 +19,8 @@ two pixels around each pixel, so tiles with a halo match the whole image.
 from __future__ import annotations
 
 import numpy as np
+import scipy
 from numpy.typing import NDArray
-from scipy import ndimage
 
 from kernels.optics import Sweep
 
@@ -29,7 +29,7 @@ _LAPLACIAN = np.array([[0, 1, 0], [1, -4, 1], [0, 1, 0]], dtype=np.float32)
 
 def laplacian(image: NDArray) -> NDArray[np.float32]:
     """The 5-point Laplacian, half-sample symmetric edges."""
-    return ndimage.correlate(np.asarray(image, np.float32), _LAPLACIAN, mode="reflect")
+    return scipy.ndimage.correlate(np.asarray(image, np.float32), _LAPLACIAN, mode="reflect")
 
 
 def focused_image(
@@ -53,7 +53,7 @@ def focused_image(
         restored = frame - np.where(sigma <= max_deblur, 0.5 * sigma**2, 0.0) * lap
         num += weight * restored
         den += weight
-        energy = ndimage.uniform_filter(lap * lap, 5, mode="reflect")
+        energy = scipy.ndimage.uniform_filter(lap * lap, 5, mode="reflect")
         better = energy > best
         sharpest[better], best[better] = frame[better], energy[better]
     with np.errstate(invalid="ignore", divide="ignore"):

@@ -9,9 +9,20 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import ndimage
 
-_LAPLACIAN_DIFFERENCE = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], dtype=np.float64)
+
+def _immerkaer_response(img: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The response to Immerkær's mask ``[[1, -2, 1], [-2, 4, -2], [1, -2, 1]]`` on the pixels
+    whose 3 × 3 neighbourhood lies inside the image (the mask is ``[1, -2, 1]`` ⊗ ``[1, -2, 1]``,
+    so it is two second differences)."""
+    rows = img[:-2] - 2.0 * img[1:-1] + img[2:]
+    return rows[:, :-2] - 2.0 * rows[:, 1:-1] + rows[:, 2:]
+
+
+def _mean3(img: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The 3 × 3 mean on the pixels whose neighbourhood lies inside the image."""
+    rows = img[:-2] + img[1:-1] + img[2:]
+    return (rows[:, :-2] + rows[:, 1:-1] + rows[:, 2:]) / 9.0
 
 
 def noise_sigma(image: NDArray) -> float:
@@ -24,7 +35,7 @@ def noise_sigma(image: NDArray) -> float:
     img = np.asarray(image, dtype=np.float64)
     if min(img.shape) < 3:
         return 0.0
-    response = ndimage.correlate(img, _LAPLACIAN_DIFFERENCE, mode="nearest")[1:-1, 1:-1]
+    response = _immerkaer_response(img)
     return float(math.sqrt(math.pi / 2) / 6 * np.mean(np.abs(response)))
 
 
@@ -84,9 +95,8 @@ def stack_noise_model(frames: NDArray, max_side: int = 1024, bins: int = 16) -> 
         level_image = 0.5 * (crop[k] + crop[k + 1])
     else:
         residual = level_image = crop[0]
-    response = np.abs(ndimage.correlate(residual, _LAPLACIAN_DIFFERENCE,
-                                        mode="nearest"))[1:-1, 1:-1]
-    mean = ndimage.uniform_filter(level_image, 3, mode="nearest")[1:-1, 1:-1]
+    response = np.abs(_immerkaer_response(residual))
+    mean = _mean3(level_image)
     order = np.argsort(mean, axis=None)
     groups = np.array_split(order, min(bins, order.size))
     level = np.array([mean.flat[g].mean() for g in groups])

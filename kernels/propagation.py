@@ -31,8 +31,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy
 from numpy.typing import NDArray
-from scipy import ndimage
 
 from kernels.defocus_map.propagation import propagate_by_matting
 from kernels.defocus_map.reference import box_sum, guided_filter
@@ -93,7 +93,7 @@ def fill_confidence(depth: NDArray, confidence: NDArray, known: NDArray[np.bool_
     mean_conf = np.where(has, total / np.maximum(count, 1.0), 0.0)
     lo, hi = np.percentile(np.asarray(depth, np.float64)[known], [5, 95])
     scale = params.spread_scale * max(hi - lo, 1e-12)
-    distance = ndimage.distance_transform_edt(~known)
+    distance = scipy.ndimage.distance_transform_edt(~known)
     return mean_conf * np.exp(-distance / params.decay) / (1.0 + (spread / scale) ** 2)
 
 

@@ -46,7 +46,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-import scipy.linalg
+import scipy
 from numpy.typing import NDArray
 
 MODELS = ("translation", "scale", "similarity", "affine")

@@ -28,8 +28,8 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+import scipy
 from numpy.typing import NDArray
-from scipy import ndimage
 
 
 def gaussian_kernel(sigma: float, truncate: float) -> NDArray[np.float64]:
@@ -155,8 +155,8 @@ def blur(image: NDArray[np.float32], kernel: NDArray[np.float64]) -> NDArray[np.
     if len(kernel) == 1:
         return image.astype(np.float32, copy=True)
     k = kernel.astype(np.float32)
-    out = ndimage.correlate1d(image.astype(np.float32), k, axis=-1, mode="reflect")
-    return ndimage.correlate1d(out, k, axis=-2, mode="reflect")
+    out = scipy.ndimage.correlate1d(image.astype(np.float32), k, axis=-1, mode="reflect")
+    return scipy.ndimage.correlate1d(out, k, axis=-2, mode="reflect")
 
 
 def blur_opencv(image: NDArray[np.float32], kernel: NDArray[np.float64]) -> NDArray[np.float32]:

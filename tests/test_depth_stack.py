@@ -210,6 +210,25 @@ def test_opencl_vector_widths_fuse_like_the_reference(width, geometric_opencl, m
     assert np.sqrt(np.mean((out.depth[both] - ref.depth[both]) ** 2)) < 1e-3 * span
 
 
+@pytest.mark.parametrize("width", [None, 1])
+def test_opencl_later_level_paths_agree(width, geometric_opencl, monkeypatch):
+    """The later search levels read P and R through a window shared by the lanes where it fits
+    (``WINDOW`` bank intervals) and through gathers where it does not: both give the same
+    search (the same floats in the same order, up to how a compiler fuses a multiply-add,
+    :func:`_agree`). ``WINDOW = 1`` sends nearly every vector down the gather paths."""
+    gocl = geometric_opencl
+    monkeypatch.setattr(gocl, "VECTOR_WIDTH", width)
+    frames, _, depth_range, pairs, intervals, bank, noise, maps = _case(9, (83, 141), False)
+    args = (frames, pairs, intervals, bank, geo.GeometricParams(), noise, maps, depth_range)
+    runs = {}
+    for window in (1, 16):
+        monkeypatch.setattr(gocl, "WINDOW", window)
+        runs[window] = gocl.depth_stack(*args, keep_pairs=True)
+    gathered, windowed = runs[1], runs[16]
+    _agree(windowed.pairs.delta_sigma, gathered.pairs.delta_sigma, 1e-5)  # px
+    _agree(windowed.depth, gathered.depth, 8 * ULP * max(map(abs, depth_range)))
+
+
 def test_a_wide_strip_runs(backend):
     """A 1058-px-wide block (a 1024-px pipeline tile and its halo, 67 vectors of 16): the
     fusion kernel once ran in work-groups so large that PoCL's per-group private arrays

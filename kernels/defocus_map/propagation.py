@@ -15,9 +15,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy
 from numpy.typing import NDArray
-from scipy import sparse
-from scipy.sparse import linalg
 
 
 @dataclass(frozen=True)
@@ -36,7 +35,7 @@ class SegmentBlur:
     rings: NDArray[np.int32]
 
 
-def segment_adjacency(segments: NDArray[np.int32]) -> sparse.csr_matrix:
+def segment_adjacency(segments: NDArray[np.int32]) -> scipy.sparse.csr_matrix:
     """Symmetric ``(n, n)`` matrix of shared boundary lengths (4-neighbour pixel pairs)."""
     n = int(segments.max()) + 1
     a = np.concatenate([segments[:, :-1].ravel(), segments[:-1, :].ravel()])
@@ -44,7 +43,7 @@ def segment_adjacency(segments: NDArray[np.int32]) -> sparse.csr_matrix:
     differ = a != b
     a, b = a[differ], b[differ]
     ones = np.ones(a.size, np.float64)
-    m = sparse.coo_matrix((ones, (a, b)), shape=(n, n)).tocsr()
+    m = scipy.sparse.coo_matrix((ones, (a, b)), shape=(n, n)).tocsr()
     return (m + m.T).tocsr()
 
 
@@ -99,7 +98,7 @@ def propagate_by_segments(values: NDArray, weights: NDArray,
                        rings[seg].reshape(shape))
 
 
-def matting_laplacian(image: NDArray, epsilon: float = 1e-5) -> sparse.csr_matrix:
+def matting_laplacian(image: NDArray, epsilon: float = 1e-5) -> scipy.sparse.csr_matrix:
     """The matting Laplacian of a grey image (Levin et al. 2008, Eq. 12), 3×3 windows.
 
     ``L_ij = Σ_{k: i,j ∈ w_k} (δ_ij − (1 + (I_i − μ_k)(I_j − μ_k)/(σ_k² + ε/|w|)) / |w|)``
@@ -136,7 +135,7 @@ def matting_laplacian(image: NDArray, epsilon: float = 1e-5) -> sparse.csr_matri
         rows.append(i.ravel())
         cols.append((i + dy * w + dx).ravel())
         data.append(acc[ys, xs].ravel())
-    return sparse.csr_matrix((np.concatenate(data), (np.concatenate(rows),
+    return scipy.sparse.csr_matrix((np.concatenate(data), (np.concatenate(rows),
                                                      np.concatenate(cols))), shape=(h * w,) * 2)
 
 
@@ -155,8 +154,8 @@ def propagate_by_matting(image: NDArray, values: NDArray, lam: float = 0.001,
     if not known.any():
         return np.zeros(v.shape, np.float32)
     lap = matting_laplacian(image, epsilon)
-    d = sparse.diags(known.ravel().astype(np.float64))
+    d = scipy.sparse.diags(known.ravel().astype(np.float64))
     rhs = lam * np.where(known, v, 0.0).ravel()
     system = (lap + lam * d).tocsc()
-    solution = linalg.spsolve(system, rhs, permc_spec="MMD_AT_PLUS_A")
+    solution = scipy.sparse.linalg.spsolve(system, rhs, permc_spec="MMD_AT_PLUS_A")
     return solution.reshape(v.shape).astype(np.float32)

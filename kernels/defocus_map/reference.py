@@ -56,8 +56,8 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+import scipy
 from numpy.typing import NDArray
-from scipy import ndimage
 
 from kernels.defocus_map.propagation import propagate_by_matting, propagate_by_segments
 from kernels.defocus_map.segmentation import l0_smooth, segment
@@ -216,10 +216,9 @@ def gaussian_gradient(image: NDArray, sigma: float,
     g, d = derivative_taps(sigma, truncate)
     img = np.asarray(image, np.float64)
     # convolve1d flips the taps: (d * f)(y) = Σ d(x) f(y − x)
-    gx = ndimage.convolve1d(ndimage.convolve1d(img, g, axis=0, mode="reflect"), d, axis=1,
-                            mode="reflect")
-    gy = ndimage.convolve1d(ndimage.convolve1d(img, g, axis=1, mode="reflect"), d, axis=0,
-                            mode="reflect")
+    convolve1d = scipy.ndimage.convolve1d
+    gx = convolve1d(convolve1d(img, g, axis=0, mode="reflect"), d, axis=1, mode="reflect")
+    gy = convolve1d(convolve1d(img, g, axis=1, mode="reflect"), d, axis=0, mode="reflect")
     return gx, gy
 
 
@@ -415,8 +414,8 @@ def edge_fields(image: NDArray, params: DefocusMapParams, noise_sigma: float) ->
 def box_sum(a: NDArray, radius: int) -> NDArray[np.float64]:
     """Sum over the ``(2r+1)²`` window around each pixel, half-sample symmetric edges."""
     size = 2 * radius + 1
-    out = ndimage.uniform_filter1d(np.asarray(a, np.float64), size, axis=0, mode="reflect")
-    return ndimage.uniform_filter1d(out, size, axis=1, mode="reflect") * (size * size)
+    out = scipy.ndimage.uniform_filter1d(np.asarray(a, np.float64), size, axis=0, mode="reflect")
+    return scipy.ndimage.uniform_filter1d(out, size, axis=1, mode="reflect") * (size * size)
 
 
 def guided_filter(guide: NDArray, values: NDArray, weights: NDArray, radius: int,
@@ -496,7 +495,7 @@ def canny_edges(fields: EdgeFields, params: DefocusMapParams, noise_sigma: float
     thin = non_maximum_suppression(fields.magnitude, fields.gx, fields.gy)
     weak = thin & (fields.magnitude >= low)
     strong = thin & (fields.magnitude >= high)
-    labels, n = ndimage.label(weak, structure=np.ones((3, 3), bool))
+    labels, n = scipy.ndimage.label(weak, structure=np.ones((3, 3), bool))
     if n == 0:
         return np.zeros(weak.shape, bool)
     keep = np.zeros(n + 1, bool)
@@ -646,8 +645,8 @@ def dense_confidence(blur: NDArray, blur_edges: NDArray, support: NDArray, sprea
     ambiguity = b - np.sqrt(np.maximum(b * b - s * s, 0.0))
     on = np.isfinite(blur_edges)
     values = np.where(on, blur_edges, 0.0).astype(np.float64)
-    near = ndimage.gaussian_filter(on.astype(np.float64), params.local_sigma, mode="reflect")
-    local = ndimage.gaussian_filter(values, params.local_sigma, mode="reflect")
+    near = scipy.ndimage.gaussian_filter(on.astype(np.float64), params.local_sigma, mode="reflect")
+    local = scipy.ndimage.gaussian_filter(values, params.local_sigma, mode="reflect")
     has_local = near > 1e-3
     local = np.where(has_local, local / np.where(has_local, near, 1.0), b)
     n = np.maximum(np.asarray(support, np.float64), 1.0)

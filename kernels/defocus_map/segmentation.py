@@ -14,8 +14,8 @@ tile they see only the tile and its halo (see :func:`kernels.defocus_map.referen
 from __future__ import annotations
 
 import numpy as np
+import scipy
 from numpy.typing import NDArray
-from scipy import fft
 
 
 def segment(image: NDArray, sigma: float = 0.8, k: float = 70.0,
@@ -56,7 +56,7 @@ def l0_smooth(image: NDArray, lam: float = 0.02, kappa: float = 2.0,
     fy = 2.0 - 2.0 * np.cos(2.0 * np.pi * np.fft.fftfreq(h))[:, None]
     fx = 2.0 - 2.0 * np.cos(2.0 * np.pi * np.fft.rfftfreq(w))[None, :]
     laplace = fx + fy  # |F(∂x)|² + |F(∂y)|²
-    f_image = fft.rfft2(img, workers=-1)
+    f_image = scipy.fft.rfft2(img, workers=-1)
     s = img.copy()
     beta = 2.0 * lam
     while beta < beta_max:
@@ -67,7 +67,8 @@ def l0_smooth(image: NDArray, lam: float = 0.02, kappa: float = 2.0,
         dy[flat] = 0.0
         # ∇ᵀ(h, v): the adjoint of the forward differences
         div = (np.roll(dx, 1, axis=1) - dx) + (np.roll(dy, 1, axis=0) - dy)
-        s = fft.irfft2((f_image + beta * fft.rfft2(div, workers=-1)) / (1.0 + beta * laplace),
-                       s=(h, w), workers=-1)
+        f_div = scipy.fft.rfft2(div, workers=-1)
+        s = scipy.fft.irfft2((f_image + beta * f_div) / (1.0 + beta * laplace), s=(h, w),
+                             workers=-1)
         beta *= kappa
     return s

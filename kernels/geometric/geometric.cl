@@ -11,6 +11,7 @@
 //   SLEV   levels of the multi-scale search (the same for every pixel of a pair)
 //   VW     floats per work-item in the vector kernels (16 on AVX-512 CPUs, 1 on GPUs)
 //   LS     output columns per work-group of pair_search (LS / VW work-items)
+//   WIN    bank intervals the later levels read as vectors (a window shared by the lanes)
 //   BW     columns per block of the stored bank levels: VW on CPUs (a work-item's levels are
 //          one contiguous stream), LS on GPUs (a work-group's loads coalesce)
 //   QSCALE vertical window sums are exact 64-bit integer sums of squares quantised to
@@ -598,16 +599,58 @@ __kernel void pair_search(
                 TRACK(rv, rz, rk, NPTS)
                 FINISH_LEVEL(step)
             }
-            // later levels: a grid per column. Where every lane's interval lies within two
-            // bank intervals (known from the ends' levels), P, R and the variances are
+            // later levels: a grid per column. The candidates of a lane lie between the bank
+            // intervals of its grid's ends (lk, rk, known from the previous level). Where the
+            // lanes' ends share one side and at most WIN intervals, with one of margin either
+            // side (float rounding of the ends), P and R of those side-levels are read once as
+            // vectors and a candidate's interval is the count of the window's variances at or
+            // below its t: the same interval as the table's, without gathers. Otherwise, where
+            // every lane's interval lies within two bank intervals, P, R and the variances are
             // gathered once for the level; otherwise per candidate.
             for (int level = 2; level < SLEV; ++level) {
                 RESET_TRACK()
                 const floatv step = (hi - lo) / NPTS;
                 TRACK(lv, lz, lk, 0)
                 const intv kd = rk - lk;
-                const intv near = ((lz < n_neg) == (rz < n_neg)) & (kd <= 1) & (kd >= -1);
-                if (AND_LANES(near)) {
+                const intv l_neg = lz < n_neg, r_neg = rz < n_neg;
+                const int all_neg = AND_LANES(l_neg & r_neg) != 0;
+                const int all_pos = OR_LANES(l_neg | r_neg) == 0;
+                const int w_top = (all_neg ? n_neg : n_pos) - 2;
+                int w_lo = MIN_LANES(SEL(kd < 0, rk, lk)) - 1;
+                int w_hi = MAX_LANES(SEL(kd < 0, lk, rk)) + 1;
+                w_lo = w_lo > 0 ? w_lo : 0;
+                w_hi = w_hi < w_top ? w_hi : w_top;
+                const intv near = (l_neg == r_neg) & (kd <= 1) & (kd >= -1);
+                if ((all_neg || all_pos) && w_hi - w_lo < WIN) {
+                    const int zo = all_neg ? 0 : n_neg;
+                    const int nw = w_hi - w_lo + 1;
+                    floatv pw[WIN + 1], rw[WIN];
+                    for (int j = 0; j <= nw; ++j) {
+                        pw[j] = LLOAD(mp + (zo + w_lo + j) * LS + col);
+                        if (j < nw)
+                            rw[j] = LLOAD(mr + (zo + w_lo + j) * LS + col);
+                    }
+                    floatv c = lo + step;
+                    for (int i = 1; i < NPTS; ++i, c += step) {
+                        const floatv t = c * c;
+                        floatv p0 = pw[0], p1 = pw[1], r_ = rw[0];
+                        floatv v0 = var[w_lo], idt = inv_dt[w_lo];
+                        intv k = w_lo;
+                        for (int j = 1; j < nw; ++j) {
+                            const intv up = t >= var[w_lo + j];
+                            p0 = SEL(up, pw[j], p0);
+                            p1 = SEL(up, pw[j + 1], p1);
+                            r_ = SEL(up, rw[j], r_);
+                            v0 = SEL(up, (floatv)var[w_lo + j], v0);
+                            idt = SEL(up, (floatv)inv_dt[w_lo + j], idt);
+                            k = SEL(up, (intv)(w_lo + j), k);
+                        }
+                        floatv a = (t - v0) * idt;
+                        a = SEL(a > 0.0f, SEL(a < 1.0f, a, (floatv)1.0f), (floatv)0.0f);
+                        const floatv v = (1.0f - a) * p0 + a * p1 - a * (1.0f - a) * r_;
+                        TRACK(v, k + zo, k, i)
+                    }
+                } else if (AND_LANES(near)) {
                     const intv down = kd < 0;
                     const intv k0 = SEL(down, rk, lk), z0 = SEL(down, rz, lz);
                     const intv two = kd != 0;

@@ -61,6 +61,7 @@ VECTOR_WIDTH: int | None = None
 BANK_ROWS = 8  # level rows per bank_levels work-item (BR in geometric.cl, fixed there)
 NT_STORES = True  # CPU devices (PoCL): bank levels stored with non-temporal stores
 PREFETCH_ROWS = 4  # CPU devices: the search prefetches the level rows this far ahead (0: off)
+WINDOW = 16  # bank intervals of the later levels' shared window (WIN in geometric.cl)
 
 
 @functools.cache
@@ -336,7 +337,7 @@ class _Strips:
     def _programs(self) -> None:
         plan, vw, wr = self.plan, self.dev.vw, self.plan.window_radius
         common = (f"-DWR={wr}", f"-DNPTS={plan.points}", f"-DVW={vw}", f"-DLS={self.ls}",
-                  f"-DBW={vw if vw > 1 else self.ls}",
+                  f"-DBW={vw if vw > 1 else self.ls}", f"-DWIN={WINDOW}",
                   f"-DNT_STORES={int(NT_STORES and self.dev.is_cpu)}",
                   f"-DPREFETCH={PREFETCH_ROWS if self.dev.is_cpu else 0}",
                   f"-DQSCALE={quantum_scale(wr, self.frames, self.scale):.1f}f",

@@ -45,8 +45,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import scipy
 from numpy.typing import NDArray
-from scipy import ndimage
 
 from kernels.fusion import fuse_pair_depths
 from kernels.optics import PairDepthMap
@@ -125,8 +125,8 @@ def window_sum(x: FloatArray, radius: int) -> FloatArray:
     if radius == 0:
         return x.astype(np.float32, copy=True)
     ones = np.ones(2 * radius + 1, dtype=np.float32)
-    out = ndimage.correlate1d(x, ones, axis=-1, mode="reflect")
-    return ndimage.correlate1d(out, ones, axis=-2, mode="reflect")
+    out = scipy.ndimage.correlate1d(x, ones, axis=-1, mode="reflect")
+    return scipy.ndimage.correlate1d(out, ones, axis=-2, mode="reflect")
 
 
 @dataclass(frozen=True)

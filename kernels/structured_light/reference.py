@@ -42,9 +42,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import scipy
 from numpy.typing import ArrayLike, NDArray
-from scipy import ndimage
-from scipy.special import ndtr
 
 from kernels.optics import BlurDepthCurve
 
@@ -265,9 +264,9 @@ def average_along(image: NDArray, along: int) -> NDArray[np.float32]:
     if along == 1:
         return img.copy()
     ok = np.isfinite(img)
-    total = ndimage.uniform_filter1d(np.where(ok, img, 0.0).astype(np.float64), along, axis=0,
+    total = scipy.ndimage.uniform_filter1d(np.where(ok, img, 0.0).astype(np.float64), along, axis=0,
                                      mode="constant")
-    count = ndimage.uniform_filter1d(ok.astype(np.float64), along, axis=0, mode="constant")
+    count = scipy.ndimage.uniform_filter1d(ok.astype(np.float64), along, axis=0, mode="constant")
     with np.errstate(invalid="ignore", divide="ignore"):
         out = total / count
     return np.where(count > 0.5 / along, out, np.nan).astype(np.float32)
@@ -351,7 +350,7 @@ def _phi(t: NDArray) -> NDArray:
 def _ramp_free_integral(t: NDArray) -> NDArray:
     """``H(t) = G(t) − max(t, 0) = φ(t) − |t|Φ(−|t|)``, ``G(t) = tΦ(t) + φ(t)``: even, ≥ 0."""
     a = np.abs(t)
-    return _phi(t) - a * ndtr(-a)
+    return _phi(t) - a * scipy.special.ndtr(-a)
 
 
 def pattern_edges(pattern: StripePattern, neighbours: int) -> tuple[NDArray, NDArray, NDArray]:
@@ -385,7 +384,7 @@ def stripe_profile(offsets: ArrayLike, shift: ArrayLike, sigma_left: ArrayLike,
     u_lo = np.asarray(offsets, np.float64)[..., :, None] - 0.5 - edges[..., None, :]
     t_lo, t_hi = u_lo / s, (u_lo + 1.0) / s
     e = np.clip(u_lo + 1.0, 0.0, 1.0) + s * (_ramp_free_integral(t_hi) - _ramp_free_integral(t_lo))
-    d_edge = -(ndtr(t_hi) - ndtr(t_lo))
+    d_edge = -(scipy.special.ndtr(t_hi) - scipy.special.ndtr(t_lo))
     d_sigma = (_phi(t_hi) - _phi(t_lo)) * signs
     return (e @ signs, d_edge @ signs, d_sigma @ (side == 0).astype(np.float64),
             d_sigma @ (side == 1).astype(np.float64))

@@ -15,7 +15,7 @@ from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from scipy import ndimage
+import scipy
 
 from kernels import BackendSpec, get_backend
 from kernels.calibration import BlurSlopeFit, fit_blur_slope
@@ -46,7 +46,7 @@ def calibrate_blur_slope(context: StackContext, manifest: FocusSweep,
     # pixels whose focus varies by more than a frame step over the search window see a mix of
     # blurs; they would flatten the fit, so they do not vote
     size = 2 * geo.window_radius + 1
-    span = ndimage.maximum_filter(focus, size) - ndimage.minimum_filter(focus, size)
+    span = scipy.ndimage.maximum_filter(focus, size) - scipy.ndimage.minimum_filter(focus, size)
     step = float(np.mean(np.abs(np.diff(z))))
     focus = np.where(span <= cfg.max_focus_span * step, focus, np.nan)
     # centred windows: a pair's Δσ is judged where the focus is flat, so no shifting is needed

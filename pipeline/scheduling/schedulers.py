@@ -26,9 +26,6 @@ from dataclasses import dataclass
 from functools import partial
 from typing import Any
 
-import dask
-from dask.callbacks import Callback
-
 from pipeline.config.sections import ScheduleConfig
 from pipeline.errors import InputError
 from pipeline.progress import Progress
@@ -91,18 +88,6 @@ def die_with_parent(parent: int) -> None:
         os._exit(1)
 
 
-class _TaskProgress(Callback):
-    """Advance a :class:`Progress` each time a tile task finishes (local schedulers)."""
-
-    def __init__(self, progress: Progress, keys: set[Any]) -> None:
-        super().__init__()
-        self.progress, self.keys = progress, keys
-
-    def _posttask(self, key: Any, result: Any, dsk: Any, state: Any, worker_id: Any) -> None:
-        if key in self.keys:
-            self.progress.advance()
-
-
 def run_tasks(
     task: Callable[[Any], Any],
     items: Sequence[Any],
@@ -128,13 +113,7 @@ def run_tasks(
         return results
     if schedule.kind == "distributed":
         return _run_distributed(task, items, schedule, progress, setup)
-    wrapped = _WithSetup(task, setup)
-    delayed = [dask.delayed(wrapped, pure=False)(item) for item in items]
-    extra = ({"initializer": partial(die_with_parent, os.getpid())}
-             if schedule.kind == "processes" else {})
-    with _TaskProgress(progress, {d.key for d in delayed}):
-        return list(dask.compute(*delayed, scheduler=schedule.kind,
-                                 num_workers=schedule.worker_count, **extra))
+    return _run_local(task, items, schedule, progress, setup)
 
 
 @dataclass(frozen=True)
@@ -148,6 +127,31 @@ class _WithSetup:
         if self.setup is not None:
             self.setup()
         return self.task(item)
+
+
+def _run_local(task: Callable[[Any], Any], items: Sequence[Any], schedule: ScheduleConfig,
+               progress: Progress, setup: Callable[[], Any] | None) -> list[Any]:
+    """Dask's ``threads`` or ``processes`` scheduler (Dask is imported here, not at start-up:
+    the default ``sync`` runs without it)."""
+    import dask
+    from dask.callbacks import Callback
+
+    delayed = [dask.delayed(_WithSetup(task, setup), pure=False)(item) for item in items]
+    keys = {d.key for d in delayed}
+
+    class TaskProgress(Callback):
+        """Advance the progress each time a tile task finishes."""
+
+        def _posttask(self, key: Any, result: Any, dsk: Any, state: Any,
+                      worker_id: Any) -> None:
+            if key in keys:
+                progress.advance()
+
+    extra = ({"initializer": partial(die_with_parent, os.getpid())}
+             if schedule.kind == "processes" else {})
+    with TaskProgress():
+        return list(dask.compute(*delayed, scheduler=schedule.kind,
+                                 num_workers=schedule.worker_count, **extra))
 
 
 def _run_distributed(task: Callable[[Any], Any], items: Sequence[Any], schedule: ScheduleConfig,

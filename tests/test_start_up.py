@@ -1,0 +1,21 @@
+"""``dfd depth`` starts without the libraries only other commands need: SciPy's submodules
+(``scipy.ndimage`` alone takes about 0.2 s to import) and Dask (0.1 s; the default ``sync``
+schedule runs without it). Modules import them where they are used (``scipy.ndimage.x``
+through the lazy ``scipy`` package, ``import dask`` in the Dask scheduler)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+DEPTH_PATH = ("pipeline.cli.app", "pipeline.stages.depth", "pipeline.methods.geometric",
+              "kernels.geometric.opencl", "kernels.noise")
+HEAVY = ("scipy.ndimage", "scipy.sparse", "scipy.fft", "scipy.special", "scipy.linalg", "dask")
+
+
+def test_the_depth_command_imports_no_heavy_library():
+    code = (f"import sys\nfor m in {DEPTH_PATH!r}: __import__(m)\n"
+            f"print(' '.join(m for m in {HEAVY!r} if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.split() == [], f"imported at start-up: {out.stdout.strip()}"
