@@ -11,12 +11,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 
-def _immerkaer_response(img: NDArray[np.float64]) -> NDArray[np.float64]:
+def _immerkaer_response(img: NDArray) -> NDArray:
     """The response to Immerkær's mask ``[[1, -2, 1], [-2, 4, -2], [1, -2, 1]]`` on the pixels
     whose 3 × 3 neighbourhood lies inside the image (the mask is ``[1, -2, 1]`` ⊗ ``[1, -2, 1]``,
     so it is two second differences)."""
-    rows = img[:-2] - 2.0 * img[1:-1] + img[2:]
-    return rows[:, :-2] - 2.0 * rows[:, 1:-1] + rows[:, 2:]
+    rows = img[:-2] - 2 * img[1:-1] + img[2:]
+    return rows[:, :-2] - 2 * rows[:, 1:-1] + rows[:, 2:]
 
 
 def _mean3(img: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -30,9 +30,13 @@ def noise_sigma(image: NDArray) -> float:
     estimation"): the mean absolute response to a mask that cancels locally planar and
     quadratic-free structure, scaled by ``√(π/2)/6``.
 
-    Texture leaks into the estimate, so call it on the most blurred frame of a stack.
+    Texture leaks into the estimate, so call it on the most blurred frame of a stack. Integer
+    frames (8 or 16 bits) are filtered in exact integer arithmetic, others in float64; the
+    estimate is linear in the intensities, ``noise_sigma(s·I) = s·noise_sigma(I)``.
     """
-    img = np.asarray(image, dtype=np.float64)
+    image = np.asarray(image)
+    exact = image.dtype.kind in "ui" and image.dtype.itemsize <= 2  # |response| < 2^20
+    img = image.astype(np.int32 if exact else np.float64)
     if min(img.shape) < 3:
         return 0.0
     response = _immerkaer_response(img)

@@ -7,6 +7,7 @@ from dataclasses import fields
 
 import pytest
 
+from kernels import BackendSpec
 from kernels.aif import AifParams
 from kernels.focus import FocusParams
 from kernels.geometric.reference import GeometricParams
@@ -14,7 +15,7 @@ from kernels.mrf.reference import MRFParams
 from kernels.registration import RegistrationParams
 from pipeline.config import config_dict, load_config, load_pipeline_config, with_overrides
 from pipeline.config.loader import CONFIG_DIR, SECTIONS
-from pipeline.config.sections import PipelineConfig, key_of
+from pipeline.config.sections import GeometricConfig, PipelineConfig, key_of
 from pipeline.errors import InputError
 from tests.conftest import run_cli
 
@@ -118,3 +119,13 @@ def test_dfd_depth_refuses_bad_options_and_writes_nothing(small_dump, tmp_path, 
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and needle in err, err
     assert not (store / "depth").exists()
+
+
+@pytest.mark.parametrize("tile,reference_tile,kernels,numpy", [
+    (4096, 1024, 4096, 1024), (512, 1024, 512, 512), (0, 1024, 0, 0), (2048, 0, 2048, 0)])
+def test_geometric_tile_per_backend(tile, reference_tile, kernels, numpy):
+    """The kernels take ``tile``; the NumPy reference at most ``reference_tile`` (0: a chunk)."""
+    section = GeometricConfig(tile=tile, reference_tile=reference_tile)
+    assert section.tile_for(BackendSpec("opencl")) == kernels
+    assert section.tile_for(BackendSpec("taichi")) == kernels
+    assert section.tile_for(BackendSpec("numpy")) == numpy

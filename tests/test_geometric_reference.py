@@ -120,6 +120,13 @@ def test_two_points_would_never_shrink_the_interval():
         geo.search_level_count(8.0, 2, 0.02)
 
 
+def test_points_fit_the_kernels_bit_sets():
+    """The OpenCL search keeps the first level's minima as bits of a 32-bit int."""
+    assert geo.GeometricParams(points=geo.MAX_POINTS).points == 30
+    with pytest.raises(ValueError, match="from 4 to 30"):
+        geo.GeometricParams(points=32)
+
+
 def test_bank_must_cover_the_search():
     bank = BlurBank.covering(2.0)
     with pytest.raises(ValueError, match="blur bank"):

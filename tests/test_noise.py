@@ -32,3 +32,18 @@ def test_noise_sigma_of_white_noise():
     img = 0.5 + 0.02 * np.random.default_rng(0).standard_normal((512, 512))
     assert math.isclose(noise.noise_sigma(img), 0.02, rel_tol=0.02)
     assert noise.noise_sigma(np.zeros((2, 9))) == 0.0
+
+
+def test_integer_frames_are_filtered_exactly():
+    """16-bit frames: the response is exact integer arithmetic (equal to SciPy's on the same
+    integers), and the estimate is the one of the scaled float frames, to the float32 rounding
+    of the scaling (one half ulp, 2⁻²⁴ relative, per value; the mean of their effects is
+    smaller still)."""
+    raw = np.random.default_rng(5).integers(0, 65536, (6, 40, 52)).astype(np.uint16)
+    ints = raw[0].astype(np.int64)
+    np.testing.assert_array_equal(noise._immerkaer_response(raw[0].astype(np.int32)),
+                                  ndimage.correlate(ints, MASK.astype(np.int64))[1:-1, 1:-1])
+    scale = 1.0 / 65535
+    scaled = raw.astype(np.float32) * np.float32(scale)
+    assert math.isclose(noise.stack_noise_sigma(raw) * scale, noise.stack_noise_sigma(scaled),
+                        rel_tol=2.0**-23)

@@ -354,7 +354,7 @@ __kernel void pair_search(
     }
 
     // ---- phase A
-    intv lo_neg = n_neg, hi_neg = -1, lo_pos = n_pos, hi_pos = -1;
+    int reached = 0;  // bit b: grid point b is the first level's minimum at some pixel
     const size_t lstep_s[2] = {(size_t)neg_src_nl * BW, (size_t)pos_src_nl * BW};
     const size_t tstep_s[2] = {(size_t)neg_tgt_nl * BW, (size_t)pos_tgt_nl * BW};
     for (int r = r0; r < r1; ++r) {
@@ -433,21 +433,24 @@ __kernel void pair_search(
             LSTORE_G(keep + 2 * f + at, SEL(best > 0, nlv, best_v));
             LSTORE_G(keep + 3 * f + at, SEL(best < NPTS, nrv, best_v));
             LSTORE_G(keep + 4 * f + at, best_v);
-            // the intervals the later levels can reach, on each side
-            lo_neg = SEL(IGATHER(reach, 4 * best) < lo_neg, IGATHER(reach, 4 * best), lo_neg);
-            hi_neg = SEL(IGATHER(reach, 4 * best + 1) > hi_neg, IGATHER(reach, 4 * best + 1),
-                         hi_neg);
-            lo_pos = SEL(IGATHER(reach, 4 * best + 2) < lo_pos, IGATHER(reach, 4 * best + 2),
-                         lo_pos);
-            hi_pos = SEL(IGATHER(reach, 4 * best + 3) > hi_pos, IGATHER(reach, 4 * best + 3),
-                         hi_pos);
+            reached |= OR_LANES((intv)1 << best);
         }
         barrier(CLK_LOCAL_MEM_FENCE);
     }
-    bounds[4 * lid] = MIN_LANES(lo_neg);
-    bounds[4 * lid + 1] = MAX_LANES(hi_neg);
-    bounds[4 * lid + 2] = MIN_LANES(lo_pos);
-    bounds[4 * lid + 3] = MAX_LANES(hi_pos);
+    // the intervals the later levels can reach from the minima, on each side
+    int lo_neg = n_neg, hi_neg = -1, lo_pos = n_pos, hi_pos = -1;
+    for (int b = 0; b <= NPTS; ++b) {
+        if (!((reached >> b) & 1))
+            continue;
+        lo_neg = reach[4 * b] < lo_neg ? reach[4 * b] : lo_neg;
+        hi_neg = reach[4 * b + 1] > hi_neg ? reach[4 * b + 1] : hi_neg;
+        lo_pos = reach[4 * b + 2] < lo_pos ? reach[4 * b + 2] : lo_pos;
+        hi_pos = reach[4 * b + 3] > hi_pos ? reach[4 * b + 3] : hi_pos;
+    }
+    bounds[4 * lid] = lo_neg;
+    bounds[4 * lid + 1] = hi_neg;
+    bounds[4 * lid + 2] = lo_pos;
+    bounds[4 * lid + 3] = hi_pos;
     barrier(CLK_LOCAL_MEM_FENCE);
     int klo_neg = n_neg, khi_neg = -1, klo_pos = n_pos, khi_pos = -1;
     for (int w = 0; w < LS / VW; ++w) {
@@ -560,12 +563,22 @@ __kernel void pair_search(
             const intv inner_lo = best > 0, inner_hi = best < NPTS;
             const intv below = SEL(inner_lo, best - 1, (intv)0);
             const intv above = SEL(inner_hi, best + 1, (intv)NPTS);
-            z_best = IGATHER(cz, best);
-            k_best = IGATHER(ck, best);
-            lz = IGATHER(cz, below);
-            lk = IGATHER(ck, below);
-            rz = IGATHER(cz, above);
-            rk = IGATHER(ck, above);
+            // every lane tried the same first-level candidates: each lane's minimum and its
+            // neighbours are picked among the (few) minima present, not gathered per lane
+            const int present = OR_LANES((intv)1 << best);
+            z_best = 0; k_best = 0; lz = 0; lk = 0; rz = 0; rk = 0;
+            for (int b = 0; b <= NPTS; ++b) {
+                if (!((present >> b) & 1))
+                    continue;
+                const intv on = best == b;
+                const int bl = b > 0 ? b - 1 : 0, ba = b < NPTS ? b + 1 : NPTS;
+                z_best = SEL(on, (intv)cz[b], z_best);
+                k_best = SEL(on, (intv)ck[b], k_best);
+                lz = SEL(on, (intv)cz[bl], lz);
+                lk = SEL(on, (intv)ck[bl], lk);
+                rz = SEL(on, (intv)cz[ba], rz);
+                rk = SEL(on, (intv)ck[ba], rk);
+            }
             floatv lo = alpha, hi;
             lo = lo + step0 * TO_FLOAT(below);
             delta = lo + step0 * TO_FLOAT(best - below);
@@ -574,7 +587,6 @@ __kernel void pair_search(
             // minima present among the lanes gives uniform candidates
             if (SLEV > 1) {
                 const intv best0 = best;
-                const int present = OR_LANES((intv)1 << best0);
                 RESET_TRACK()
                 const floatv step = (hi - lo) / NPTS;
                 TRACK(lv, lz, lk, 0)

@@ -58,6 +58,7 @@ PAIR_LS = (64, 32, 16)  # pair_search output columns per work-group, largest fir
 # Floats per work-item; None: the device's (CPU: its native SIMD width, GPU: 1). Tests set it
 # to run the GPU's code path (1) or another CPU's (4, 8) on this machine.
 VECTOR_WIDTH: int | None = None
+BANK_COLS = 512  # level columns per bank_levels work-group (fewer on small images)
 BANK_ROWS = 8  # level rows per bank_levels work-item (BR in geometric.cl, fixed there)
 NT_STORES = True  # CPU devices (PoCL): bank levels stored with non-temporal stores
 PREFETCH_ROWS = 4  # CPU devices: the search prefetches the level rows this far ahead (0: off)
@@ -90,8 +91,9 @@ class _Device:
             self.vw = VECTOR_WIDTH
         self.max_wg = int(dev.max_work_group_size)
         self.local_mem = int(dev.local_mem_size)
-        # bank_levels: ~256 columns per work-group keeps the blur halo overhead small
-        self.bank_ls = max(1, min(self.max_wg, 256 // self.vw))
+        # bank_levels: ~512 columns per work-group keeps the blur halo overhead small (the
+        # widest kernel's 2 × 26 columns are 10 % of them)
+        self.bank_ls = max(1, min(self.max_wg, BANK_COLS // self.vw))
 
     def pair_ls(self, nz: int, window_radius: int) -> int:
         """Output columns per pair_search work-group whose local arrays fit the device."""

@@ -55,6 +55,9 @@ from kernels.scale_space import BlurBank, blur_levels
 FloatArray = NDArray[np.float32]
 
 
+MAX_POINTS = 30  # grid intervals per search level, at most
+
+
 @dataclass(frozen=True)
 class GeometricParams:
     """Parameters of the Δσ search (defaults tuned on rendered stacks, see README; these are
@@ -72,9 +75,11 @@ class GeometricParams:
     def __post_init__(self) -> None:
         if self.window_radius < 0:
             raise ValueError(f"window_radius must be >= 0, got {self.window_radius}")
-        if self.points < 4 or self.points % 2:
-            # n = 2 keeps the interval's width (2·w/n = w): the search would never stop.
-            raise ValueError(f"points must be an even number >= 4, got {self.points}")
+        if not 4 <= self.points <= MAX_POINTS or self.points % 2:
+            # n = 2 keeps the interval's width (2·w/n = w): the search would never stop. The
+            # OpenCL search keeps the first level's minima as the bits of a 32-bit int.
+            raise ValueError(f"points must be an even number from 4 to {MAX_POINTS}, "
+                             f"got {self.points}")
         if not self.epsilon > 0:
             raise ValueError(f"epsilon must be > 0, got {self.epsilon}")
         if not self.precision_scale > 0:

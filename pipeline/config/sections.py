@@ -132,11 +132,13 @@ class GeometricConfig(GeometricParams):
     sigma_min: float = 0.5
     truncate: float = 3.5
     keep_intermediates: bool = False
-    tile: int = 1024
+    tile: int = 2048
+    reference_tile: int = 1024
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _check(self.tile >= 0, "tile", "must be >= 0 (0: the store's chunk)")
+        for key in ("tile", "reference_tile"):
+            _check(getattr(self, key) >= 0, key, "must be >= 0 (0: the store's chunk)")
         try:
             self.bank(1.0)
         except ValueError as e:
@@ -146,6 +148,14 @@ class GeometricConfig(GeometricParams):
 
     def params(self) -> GeometricParams:
         return kernel_part(GeometricParams, self)
+
+    def tile_for(self, backend: BackendSpec) -> int:
+        """Tile side on ``backend`` (0: the store's chunk): ``tile`` on the kernels, whose
+        memory is bounded per strip of rows; on the NumPy reference, which holds every bank
+        level of a pair's frames at once (about 3 kB per pixel), at most ``reference_tile``."""
+        if backend.name != "numpy" or self.tile == 0:
+            return self.tile
+        return min(self.tile, self.reference_tile) if self.reference_tile else 0
 
     def bank(self, reach: float) -> BlurBank:
         """The blur bank covering ``|Δσ| ≤ reach``."""

@@ -59,12 +59,15 @@ class StackContext:
     def scale(self) -> float:
         return intensity_scale(self.frames.dtype)
 
-    def central_crop(self, side: int = 1024) -> np.ndarray:
-        """A central ``side × side`` crop of every frame, as float32 in the working scale."""
+    def raw_central_crop(self, side: int = 1024) -> np.ndarray:
+        """A central ``side × side`` crop of every frame, as stored."""
         _, h, w = self.shape
         y0, x0 = max(0, (h - side) // 2), max(0, (w - side) // 2)
-        crop = self.frames[:, y0 : y0 + side, x0 : x0 + side]
-        return crop.astype(np.float32) * np.float32(self.scale)
+        return np.asarray(self.frames[:, y0 : y0 + side, x0 : x0 + side])
+
+    def central_crop(self, side: int = 1024) -> np.ndarray:
+        """A central ``side × side`` crop of every frame, as float32 in the working scale."""
+        return self.raw_central_crop(side).astype(np.float32) * np.float32(self.scale)
 
 
 @dataclass

@@ -73,7 +73,9 @@ class GeometricMethod:
         pp = PairPlan.of(manifest, config.depth, sweep)
         params = config.geometric.params()
         bank = config.geometric.bank(pp.reach)
-        noise = stack_noise_sigma(context.central_crop())
+        # σ_n is linear in the intensities: measured on the stored values (exact integer
+        # arithmetic for integer frames), then scaled
+        noise = stack_noise_sigma(context.raw_central_crop()) * context.scale
         compute = GeometricTile(
             backend=backend, depth_maps=tuple(sweep.depth_map(i, j) for i, j in pp.pairs),
             pairs=pp.pairs, intervals=pp.intervals, bank=bank,
@@ -98,6 +100,7 @@ class GeometricMethod:
                 "blur_slope": sweep.blur_slope,
                 "source": "option" if config.depth.blur_slope else "manifest"}
         chunk = int(context.frames.chunks[-1])
-        tile = max(1, config.geometric.tile // chunk) * chunk if config.geometric.tile else None
+        side = config.geometric.tile_for(backend)
+        tile = max(1, side // chunk) * chunk if side else None
         return MethodPlan(halo(bank, params), outputs, compute, parameters,
                           context.depth_unit, tile=tile)
