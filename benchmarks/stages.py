@@ -1,7 +1,8 @@
 """Where the OpenCL ``depth_stack`` spends its time, stage by stage, against two rooflines.
 
-One tile of the pipeline (the default 1024-px tile plus its halo, from the centre of a
-13 × 2048² render) through :func:`kernels.geometric.opencl.profile_depth_stack` on a
+One tile of the pipeline (by default the 2048-px tile of ``dfd depth``: the whole 13 × 2048²
+render, which needs no halo; ``--tile 1024`` takes a 1024-px tile plus its halo from the
+centre) through :func:`kernels.geometric.opencl.profile_depth_stack` on a
 profiling queue: device seconds of each kernel (PoCL's event timestamps), summed per stage.
 ``search`` is timed twice, with the shipped ε and with one search level (ε large), which
 splits it into the windowed moments plus the first level, and the later levels.
@@ -23,7 +24,7 @@ implementation would need):
 Rooflines from the same run: the OpenCL FMA rate and a large copy (``benchmarks/search.py``).
 Writes ``benchmarks/STAGES.md``.
 
-    python -m benchmarks.stages [--size 2048] [--tile 1024] [--repeats 3]
+    python -m benchmarks.stages [--size 2048] [--tile 2048] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -124,7 +125,7 @@ def profile(c, block: np.ndarray, repeats: int, one_level: bool) -> dict[str, fl
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--size", type=int, default=2048)
-    ap.add_argument("--tile", type=int, default=1024)
+    ap.add_argument("--tile", type=int, default=2048)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "STAGES.md")
     args = ap.parse_args()
@@ -159,7 +160,7 @@ def main() -> None:
         f"{[round(x, 2) for x in os.getloadavg()]} (a shared machine: device times stretch "
         "with other engineers' load; shares and rates are of this run)",
         f"- input: the centre tile of a 13 × {args.size}² render, {args.tile} px plus the "
-        f"method's halo: {n} × {h} × {w} uint16, {len(c.pairs)} pairs, the `dfd depth` "
+        f"method's halo within the image: {n} × {h} × {w} uint16, {len(c.pairs)} pairs, the `dfd depth` "
         "defaults; PoCL event times, best of "
         f"{args.repeats} calls; `moments` is the search kernel with one search level, "
         "`later levels` the rest of it",
