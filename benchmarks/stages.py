@@ -160,8 +160,8 @@ def main() -> None:
         f"{[round(x, 2) for x in os.getloadavg()]} (a shared machine: device times stretch "
         "with other engineers' load; shares and rates are of this run)",
         f"- input: the centre tile of a 13 × {args.size}² render, {args.tile} px plus the "
-        f"method's halo within the image: {n} × {h} × {w} uint16, {len(c.pairs)} pairs, the `dfd depth` "
-        "defaults; PoCL event times, best of "
+        f"method's halo within the image: {n} × {h} × {w} uint16, {len(c.pairs)} pairs, the "
+        "`dfd depth` defaults; PoCL event times, best of "
         f"{args.repeats} calls; `moments` is the search kernel with one search level, "
         "`later levels` the rest of it",
         f"- rooflines of this run: FMA rate {fma['gflops']:.0f} GFLOP/s (OpenCL), copy "

@@ -1,1 +1,2 @@
-"""Presets shipped with dfd: ``optics/*.toml`` and ``pipeline/*.toml`` (package ``pipeline.configs``)."""
+"""Presets shipped with dfd: ``optics/*.toml`` and ``pipeline/*.toml`` (package
+``pipeline.configs``)."""
