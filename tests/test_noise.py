@@ -18,8 +18,9 @@ MASK = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], dtype=np.float64)
 @pytest.mark.parametrize("shape", [(3, 3), (17, 29), (64, 5)])
 def test_interior_filters_match_scipy(shape):
     img = np.random.default_rng(sum(shape)).random(shape)
-    # float64 sums of 9 terms of size ≤ 4 · max|img| ≤ 4: each result within 16 ulp of 16
-    tol = 16 * 16 * np.finfo(np.float64).eps
+    # |terms| ≤ 4 and |sums| ≤ 16: SciPy's 9-term sum rounds by at most 9 · 8 = 72 ε, the two
+    # second differences by at most 32 ε (ε: float64's machine epsilon); 256 ε covers both
+    tol = 256 * np.finfo(np.float64).eps
     np.testing.assert_allclose(noise._immerkaer_response(img),
                                ndimage.correlate(img, MASK)[1:-1, 1:-1], rtol=0, atol=tol)
     np.testing.assert_allclose(noise._mean3(img), ndimage.uniform_filter(img, 3)[1:-1, 1:-1],
