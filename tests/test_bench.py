@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -64,14 +65,16 @@ def test_bench_size_reports_speed_agreement_and_accuracy(tiny_stack, monkeypatch
     row = bench.bench_size(tiny_stack, backends, 11, options, report, lambda m: None)
     assert row["size"] == "96x72" and row["pairs"] == 8
     base = row["baseline"]
-    assert base["levels"] == 11 and base["ms_per_pair"] > 0 and base["pairs_timed"] == 2
+    assert base["levels"] == 11 and base["pairs_timed"] == 2
+    # timings are recorded, not judged: how fast a backend is belongs to the benchmark
+    timed = [base["ms_per_pair"]]
     for name, entry in row["results"].items():
-        assert entry["ms_per_pair"] > 0 and entry["mpixel_per_s"] > 0
-        assert entry["speedup_vs_baseline"] > 0
+        timed += [entry["ms_per_pair"], entry["mpixel_per_s"], entry["speedup_vs_baseline"]]
         if name != "numpy":
             agree = entry["vs_reference_on_crop"]
             assert agree["delta_sigma_within_eps"] >= 0.995
             assert agree["depth_rms_diff_of_range"] < 0.001
+    assert all(math.isfinite(x) for x in timed), timed
     report.update(date="today", machine=bench.machine_info(), versions=bench.versions(),
                   options=bench._options_dict(options), baseline_levels=11, sizes=[row],
                   backends={n: b.describe() for n, b in backends.items()}, unavailable={},

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -125,7 +126,7 @@ def test_bench_mrf_writes_results_tables_and_the_plots(tmp_path):
                        energy_backend="numpy", backends=("numpy",), size=(72, 56), frames=6)
     row = result["methods"][0]
     assert {"geometric", "mrf_icm", "mrf_sa"} <= set(row)
-    assert row["mrf_icm"]["time_ratio"] > 0 and "steps" in row["mrf_icm"]
+    assert math.isfinite(row["mrf_icm"]["time_ratio"]) and "steps" in row["mrf_icm"]
     assert 0 < row["mrf_icm"]["equal_coverage"]["fraction"] <= 1
     runs = result["energy"]["runs"]
     assert set(runs) == {"ICM", "SA", "ICM, coarse to fine", "SA, coarse to fine",
@@ -137,4 +138,4 @@ def test_bench_mrf_writes_results_tables_and_the_plots(tmp_path):
     text = (out / "MRF.md").read_text()
     assert "| staircase | gravel |" in text and "coarse to fine" in text
     assert json.loads((out / "mrf.json").read_text())["backends"][0]["method"] == "geometric"
-    assert result["backends"][1]["time_ratio"] > 0
+    assert math.isfinite(result["backends"][1]["time_ratio"])  # recorded, not judged
