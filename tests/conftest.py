@@ -22,6 +22,18 @@ def run_cli(*args: str) -> int:
     return main([str(a) for a in args])
 
 
+def refuse(capsys, *args: object, needles: tuple[str, ...] = ()) -> str:
+    """``dfd *args`` exits 2 with one line on stderr (no traceback) that names every needle;
+    returns that line."""
+    code = run_cli(*args)
+    err = capsys.readouterr().err.strip()
+    assert code == 2, err
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    for needle in needles:
+        assert needle in err, err
+    return err
+
+
 FAST_BACKENDS = tuple(b for b in BACKENDS if b != "numpy")
 
 

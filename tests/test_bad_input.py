@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 import tifffile
 
-from tests.conftest import gpu_present, manifest, run_cli, write_frames, write_manifest
+from tests.conftest import (
+    gpu_present,
+    manifest,
+    refuse,
+    run_cli,
+    write_frames,
+    write_manifest,
+)
 
 
 def _ingest_fails(capsys, dump, tmp_path, *needles):
@@ -279,24 +286,14 @@ def depth_store(small_dump, tmp_path_factory):
     return store
 
 
-def _fails(capsys, *args, needles=()):
-    code = run_cli(*args)
-    err = capsys.readouterr().err.strip()
-    assert code == 2, err
-    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
-    for needle in needles:
-        assert needle in err, err
-    return err
-
-
 def test_ground_truth_that_is_not_a_depth_map(capsys, depth_store, tmp_path):
     np.savez(tmp_path / "x.npz", depth=np.zeros((80, 96)))
-    _fails(capsys, "eval", depth_store, "--gt", tmp_path / "x.npz", needles=("x.npz", ".npz"))
+    refuse(capsys, "eval", depth_store, "--gt", tmp_path / "x.npz", needles=("x.npz", ".npz"))
     np.save(tmp_path / "s.npy", np.full((80, 96), "deep"))
-    _fails(capsys, "eval", depth_store, "--gt", tmp_path / "s.npy", needles=("s.npy", "numbers"))
+    refuse(capsys, "eval", depth_store, "--gt", tmp_path / "s.npy", needles=("s.npy", "numbers"))
     np.save(tmp_path / "o.npy", np.array([{"a": 1}], dtype=object))
-    _fails(capsys, "eval", depth_store, "--gt", tmp_path / "o.npy", needles=("o.npy",))
-    _fails(capsys, "eval", depth_store, "--gt", tmp_path, needles=("directory",))
+    refuse(capsys, "eval", depth_store, "--gt", tmp_path / "o.npy", needles=("o.npy",))
+    refuse(capsys, "eval", depth_store, "--gt", tmp_path, needles=("directory",))
 
 
 def test_eval_with_nothing_to_measure_prints_null(capsys, small_dump, tmp_path):
@@ -316,20 +313,20 @@ def test_eval_with_nothing_to_measure_prints_null(capsys, small_dump, tmp_path):
 @pytest.mark.parametrize("name", ["../x/frames", "/frames", "_staging/lock", "pairs//depth",
                                   "..", ""])
 def test_export_array_names_stay_in_the_store(capsys, depth_store, tmp_path, name):
-    _fails(capsys, "export", depth_store, "--array", name, "--out", tmp_path / "x.npy")
+    refuse(capsys, "export", depth_store, "--array", name, "--out", tmp_path / "x.npy")
     assert not list(tmp_path.iterdir())
 
 
 def test_outputs_that_name_a_directory(capsys, depth_store, tmp_path):
     (tmp_path / "taken.npy").mkdir()
-    _fails(capsys, "export", depth_store, "--out", tmp_path / "taken.npy",
-           needles=("taken.npy", "directory"))
+    refuse(capsys, "export", depth_store, "--out", tmp_path / "taken.npy",
+          needles=("taken.npy", "directory"))
     (tmp_path / "taken.ply").mkdir()
-    _fails(capsys, "mesh", depth_store, "--out", tmp_path / "taken.ply",
-           needles=("taken.ply", "directory"))
+    refuse(capsys, "mesh", depth_store, "--out", tmp_path / "taken.ply",
+          needles=("taken.ply", "directory"))
     (tmp_path / "plot.png").mkdir()
-    _fails(capsys, "eval", depth_store, "--gt", tmp_path / "none.npy", "--plot",
-           tmp_path / "plot.png", needles=("plot.png", "directory"))
+    refuse(capsys, "eval", depth_store, "--gt", tmp_path / "none.npy", "--plot",
+          tmp_path / "plot.png", needles=("plot.png", "directory"))
 
 
 def test_export_into_a_folder_that_cannot_be_written(capsys, depth_store, tmp_path, monkeypatch):
@@ -338,8 +335,8 @@ def test_export_into_a_folder_that_cannot_be_written(capsys, depth_store, tmp_pa
         raise PermissionError(13, "Permission denied", str(path))
 
     monkeypatch.setattr(np, "save", denied)
-    err = _fails(capsys, "export", depth_store, "--out", tmp_path / "d.npy",
-                 needles=("d.npy", "permission denied"))
+    err = refuse(capsys, "export", depth_store, "--out", tmp_path / "d.npy",
+                needles=("d.npy", "permission denied"))
     assert ".partial" not in err.split(":")[2]
     assert not list(tmp_path.iterdir())
 
@@ -366,7 +363,7 @@ def tiny_stores(tmp_path_factory):
 ])
 def test_frames_too_small_for_the_method(capsys, tiny_stores, shape, args):
     store = tiny_stores[shape]
-    _fails(capsys, args[0], "-q", store, *args[1:], needles=("frames", "px"))
+    refuse(capsys, args[0], "-q", store, *args[1:], needles=("frames", "px"))
 
 
 # --- options (some fixed with the typed configuration; kept here as they must stay) ----------
@@ -385,7 +382,7 @@ def test_frames_too_small_for_the_method(capsys, tiny_stores, shape, args):
 def test_options_refused(capsys, small_dump, tmp_path, args, needle):
     store = tmp_path / "s.zarr"
     assert run_cli("ingest", "-q", small_dump, store) == 0
-    _fails(capsys, "depth", "-q", store, *args, needles=(needle,))
+    refuse(capsys, "depth", "-q", store, *args, needles=(needle,))
     assert not (store / "depth").exists()
 
 
@@ -393,8 +390,8 @@ def test_unknown_key_in_a_config_file(capsys, small_dump, tmp_path):
     store = tmp_path / "s.zarr"
     assert run_cli("ingest", "-q", small_dump, store) == 0
     (tmp_path / "my.toml").write_text("[geometric]\nwindow_radus = 3\n")
-    _fails(capsys, "depth", "-q", store, "--config", tmp_path / "my.toml",
-           needles=("my.toml", "window_radus"))
+    refuse(capsys, "depth", "-q", store, "--config", tmp_path / "my.toml",
+          needles=("my.toml", "window_radus"))
 
 
 @pytest.mark.skipif(gpu_present(), reason="a GPU is here")
@@ -426,19 +423,19 @@ def test_errors_name_what_the_user_typed(capsys, small_dump, tmp_path, monkeypat
 
     monkeypatch.setattr(depth_stage, "get_backend", unavailable)
     monkeypatch.setenv("DFD_BACKEND", "taichi")
-    _fails(capsys, "depth", "-q", store, needles=("DFD_BACKEND (depth.backend)",))
-    _fails(capsys, "depth", "-q", store, "--backend", "opencl",
-           needles=("--backend (depth.backend)",))
-    _fails(capsys, "depth", "-q", store, "--set", "depth.device=gpu",
-           needles=("--set depth.device",))
+    refuse(capsys, "depth", "-q", store, needles=("DFD_BACKEND (depth.backend)",))
+    refuse(capsys, "depth", "-q", store, "--backend", "opencl",
+          needles=("--backend (depth.backend)",))
+    refuse(capsys, "depth", "-q", store, "--set", "depth.device=gpu",
+          needles=("--set depth.device",))
     monkeypatch.delenv("DFD_BACKEND")
-    _fails(capsys, "depth", "-q", store, "--config", "nosuch", needles=("--config",))
+    refuse(capsys, "depth", "-q", store, "--config", "nosuch", needles=("--config",))
 
 
 def test_outputs_inside_the_store_are_refused(capsys, depth_store, tmp_path):
     before = sorted(p.relative_to(depth_store) for p in depth_store.rglob("*"))
-    _fails(capsys, "export", depth_store, "--out", depth_store / "depth" / "c" / "0" / "0.npy",
-           needles=("inside the store",))
-    _fails(capsys, "mesh", depth_store, "--out", depth_store / "m.ply",
-           needles=("inside the store",))
+    refuse(capsys, "export", depth_store, "--out", depth_store / "depth" / "c" / "0" / "0.npy",
+          needles=("inside the store",))
+    refuse(capsys, "mesh", depth_store, "--out", depth_store / "m.ply",
+          needles=("inside the store",))
     assert sorted(p.relative_to(depth_store) for p in depth_store.rglob("*")) == before

@@ -16,19 +16,9 @@ from pathlib import Path
 import pytest
 import zarr
 
-from tests.conftest import manifest, run_cli, write_manifest
+from tests.conftest import manifest, refuse, run_cli, write_manifest
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def _fails(capsys, *args, needles=()):
-    code = run_cli(*args)
-    err = capsys.readouterr().err.strip()
-    assert code == 2, err
-    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
-    for needle in needles:
-        assert needle in err, err
-    return err
 
 
 def _tree(path: Path) -> list[tuple[str, int]]:
@@ -90,7 +80,7 @@ def stores(small_dump, kinds, tmp_path_factory):
     (("--near", "500", "--far", "600", "--f-number", "nan"), "--f-number"),
 ])
 def test_plan_errors_name_the_option(capsys, args, needle):
-    _fails(capsys, "plan", "-q", *args, needles=(needle,))
+    refuse(capsys, "plan", "-q", *args, needles=(needle,))
 
 
 @pytest.mark.parametrize("far", ["1e20", "1e300"])
@@ -118,7 +108,7 @@ def test_an_output_folder_under_a_file(capsys, small_dump, stores, tmp_path, com
             "simulate-views": ("simulate", "-q", "--kind", "views", "--size", "32x32",
                                "--out", out),
             "fuse": ("fuse", "-q", stores["stack"], stores["stack2"], "--out", out)}[command]
-    _fails(capsys, *args, needles=("is a file, not a folder",))
+    refuse(capsys, *args, needles=("is a file, not a folder",))
     assert (tmp_path / "file").read_text() == "mine"
 
 
@@ -148,8 +138,8 @@ def test_run_out_never_writes_into_what_is_not_a_run_folder(capsys, descriptor, 
            "under a file": tmp_path / "file" / "run", "a store": store,
            "a link": tmp_path / "link"}[target]
     before = {p: _tree(p) for p in (dump_copy, mine, store)}
-    _fails(capsys, "run", "-q", descriptor, "--out", out, needles=("--out",))
-    _fails(capsys, "run", "--dry-run", descriptor, "--out", out, needles=("--out",))
+    refuse(capsys, "run", "-q", descriptor, "--out", out, needles=("--out",))
+    refuse(capsys, "run", "--dry-run", descriptor, "--out", out, needles=("--out",))
     assert {p: _tree(p) for p in (dump_copy, mine, store)} == before
     assert (tmp_path / "file").read_text() == "keep"
 
@@ -172,14 +162,14 @@ def test_run_descriptor_that_is_no_toml_text(capsys, tmp_path, what, needle):
     else:
         with open(path, "wb") as f:
             f.truncate(2 << 20)  # sparse: two MiB of NUL bytes
-    _fails(capsys, "run", "-q", path, "--out", tmp_path / "out", needles=(needle,))
+    refuse(capsys, "run", "-q", path, "--out", tmp_path / "out", needles=(needle,))
     assert not (tmp_path / "out").exists()
 
 
 def test_a_binary_config_file(capsys, stores, tmp_path):
     (tmp_path / "c.toml").write_bytes(b"\x80\x81")
-    _fails(capsys, "depth", "-q", stores["stack"], "--config", tmp_path / "c.toml",
-           needles=("c.toml", "not UTF-8"))
+    refuse(capsys, "depth", "-q", stores["stack"], "--config", tmp_path / "c.toml",
+          needles=("c.toml", "not UTF-8"))
 
 
 # --- dfd report ---------------------------------------------------------------------------
@@ -204,17 +194,17 @@ def test_eval_plot_never_overwrites_the_ground_truth(capsys, stores, small_dump,
     gt = tmp_path / "gt.npy"
     shutil.copy(small_dump / "ground_truth_depth.npy", gt)
     before = gt.read_bytes()
-    _fails(capsys, "eval", stores["stack"], "--gt", gt, "--plot", gt, needles=("--plot",))
+    refuse(capsys, "eval", stores["stack"], "--gt", gt, "--plot", gt, needles=("--plot",))
     link = tmp_path / "plot.png"
     link.symlink_to(gt)
-    _fails(capsys, "eval", stores["stack"], "--gt", gt, "--plot", link, needles=("--plot",))
+    refuse(capsys, "eval", stores["stack"], "--gt", gt, "--plot", link, needles=("--plot",))
     assert gt.read_bytes() == before
 
 
 @pytest.mark.parametrize("name", ["frames"])
 def test_eval_of_an_array_that_is_no_map(capsys, stores, small_dump, name):
-    _fails(capsys, "eval", stores["stack"], "--gt", small_dump / "ground_truth_depth.npy",
-           "--array", name, needles=("--array", name, "3-D"))
+    refuse(capsys, "eval", stores["stack"], "--gt", small_dump / "ground_truth_depth.npy",
+          "--array", name, needles=("--array", name, "3-D"))
 
 
 # --- dfd simulate --kind ------------------------------------------------------------------
@@ -236,8 +226,8 @@ def test_eval_of_an_array_that_is_no_map(capsys, stores, small_dump, name):
     (("--kind", "structured-light", "--seed", "-3"), "--seed"),
 ])
 def test_simulate_refuses(capsys, tmp_path, args, needle):
-    _fails(capsys, "simulate", "-q", "--size", "48x40", "--out", tmp_path / "d", *args,
-           needles=(needle,))
+    refuse(capsys, "simulate", "-q", "--size", "48x40", "--out", tmp_path / "d", *args,
+          needles=(needle,))
     assert not (tmp_path / "d").exists()
 
 
@@ -254,7 +244,7 @@ def test_a_views_group_focused_at_infinity_is_ingested(tmp_path):
 
 def _ingest_fails(capsys, dump, tmp_path, *needles):
     store = tmp_path / "out.zarr"
-    _fails(capsys, "ingest", "-q", dump, store, needles=needles)
+    refuse(capsys, "ingest", "-q", dump, store, needles=needles)
     assert not store.exists() and not (tmp_path / "out.zarr.partial").exists()
 
 
@@ -319,8 +309,8 @@ def test_a_disparity_range_beyond_the_image_is_refused(edited, tmp_path):
 
 @pytest.mark.parametrize("frame", ["٣", "²"])
 def test_frame_takes_ascii_digits(capsys, stores, frame):
-    _fails(capsys, "depth", "-q", stores["stack"], "--method", "defocus-map", "--frame", frame,
-           needles=("--frame",))
+    refuse(capsys, "depth", "-q", stores["stack"], "--method", "defocus-map", "--frame", frame,
+          needles=("--frame",))
 
 
 def test_a_frame_for_a_method_that_uses_the_whole_stack_is_refused(small_dump, tmp_path, capsys):
@@ -341,4 +331,4 @@ def test_stripes_wider_than_the_frames_are_refused_naming_the_period(edited, tmp
     dump = edited("structured-light", _set("projector", "period_px", 60.0))
     store = tmp_path / "sl.zarr"
     assert run_cli("ingest", "-q", dump, store) == 0  # 60 px is a valid period in itself
-    _fails(capsys, "depth", "-q", store, needles=("projector.period_px", "96 px"))
+    refuse(capsys, "depth", "-q", store, needles=("projector.period_px", "96 px"))

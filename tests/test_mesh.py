@@ -24,7 +24,7 @@ from pipeline.surface.grid import GridMeshSource
 from pipeline.surface.mesh import MeshOptions, run_mesh, surface_texture
 from pipeline.surface.mesh_io import MeshData
 from tests import plain_mesh_readers as plain
-from tests.conftest import run_cli
+from tests.conftest import refuse, run_cli
 
 o3d = pytest.importorskip("open3d", reason="open3d reads the meshes back")
 
@@ -439,12 +439,7 @@ def bare_store(small_dump, tmp_path_factory):
 
 
 def _fails(capsys, tmp_path, *args, needles=()):
-    code = run_cli(*args)
-    err = capsys.readouterr().err.strip()
-    assert code == 2, err
-    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
-    for needle in needles:
-        assert needle in err, err
+    err = refuse(capsys, *args, needles=needles)
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(("out", ".out"))]
     return err
 

@@ -27,22 +27,12 @@ import zarr
 from pipeline.store.ingest import ingest
 from pipeline.store.layout import OutputSpec, StagedOutputs, open_store
 from pipeline.store.lock import WriterGone
-from tests.conftest import assert_no_unfinished_runs, run_cli, staged_tiles
+from tests.conftest import assert_no_unfinished_runs, refuse, run_cli, staged_tiles
 
 
 def _tree(folder: Path) -> dict[str, str]:
     return {p.relative_to(folder).as_posix(): hashlib.sha1(p.read_bytes()).hexdigest()
             for p in sorted(folder.rglob("*")) if p.is_file()}
-
-
-def _refused(capsys, *args: object, needles: tuple[str, ...] = ()) -> str:
-    code = run_cli(*args)
-    err = capsys.readouterr().err.strip()
-    assert code == 2, err
-    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
-    for needle in needles:
-        assert needle in err, err
-    return err
 
 
 @pytest.fixture()
@@ -67,20 +57,20 @@ def workspace(small_dump, tmp_path):
 ])
 def test_overwrite_never_touches_what_is_not_a_store(workspace, capsys, target, needle):
     before = _tree(workspace)
-    _refused(capsys, "ingest", "-q", workspace / "dump", workspace / target, "--overwrite",
-             needles=(needle,))
+    refuse(capsys, "ingest", "-q", workspace / "dump", workspace / target, "--overwrite",
+           needles=(needle,))
     assert _tree(workspace) == before
 
 
 def test_overwrite_refuses_a_link_and_without_the_flag_anything(workspace, capsys):
     (workspace / "link.zarr").symlink_to(workspace / "s.zarr")
     before = _tree(workspace)
-    _refused(capsys, "ingest", "-q", workspace / "dump", workspace / "link.zarr", "--overwrite",
-             needles=("symbolic link",))
-    _refused(capsys, "ingest", "-q", workspace / "dump", workspace / "mine",
-             needles=("not a dfd store",))
-    _refused(capsys, "ingest", "-q", workspace / "dump", workspace / "s.zarr",
-             needles=("--overwrite",))
+    refuse(capsys, "ingest", "-q", workspace / "dump", workspace / "link.zarr", "--overwrite",
+           needles=("symbolic link",))
+    refuse(capsys, "ingest", "-q", workspace / "dump", workspace / "mine",
+           needles=("not a dfd store",))
+    refuse(capsys, "ingest", "-q", workspace / "dump", workspace / "s.zarr",
+           needles=("--overwrite",))
     assert _tree(workspace) == before
     (workspace / "empty").mkdir()  # an empty folder holds nothing to lose
     assert run_cli("ingest", "-q", workspace / "dump", workspace / "empty") == 0
@@ -94,15 +84,15 @@ def test_simulate_overwrite_replaces_only_a_rendered_dump(tmp_path, capsys):
     (tmp_path / "mine" / "f").write_text("hi")
     texture = tmp_path / "out" / "texture.png"
     before = _tree(tmp_path)
-    _refused(capsys, *args, "--out", tmp_path / "mine", "--overwrite",
-             needles=("not a dump written by dfd simulate",))
+    refuse(capsys, *args, "--out", tmp_path / "mine", "--overwrite",
+           needles=("not a dump written by dfd simulate",))
     assert run_cli(*args, "--out", tmp_path / "out") == 0
     assert run_cli(*args, "--out", tmp_path / "out", "--overwrite", "--seed", "3") == 0
     from PIL import Image
 
     Image.fromarray(np.zeros((16, 16, 3), np.uint8)).save(texture)
-    _refused(capsys, *args, "--out", tmp_path / "out", "--overwrite", "--texture", texture,
-             needles=("contains the input",))
+    refuse(capsys, *args, "--out", tmp_path / "out", "--overwrite", "--texture", texture,
+           needles=("contains the input",))
     assert texture.exists()
     assert {k: v for k, v in _tree(tmp_path).items() if k.startswith("mine")} == before
 
@@ -145,16 +135,16 @@ def test_a_second_writer_exits_2_naming_the_first(workspace, capsys):
     with Holder(store, "dfd depth") as holder:
         before = _tree(store)
         named = ("`dfd depth`", f"pid {holder.proc.pid}")
-        _refused(capsys, "ingest", "-q", dump, store, "--overwrite", needles=named)
-        _refused(capsys, "depth", "-q", store, "--method", "dff", needles=named)
-        _refused(capsys, "aif", "-q", store, needles=named)
-        _refused(capsys, "register", "-q", store, needles=named)
+        refuse(capsys, "ingest", "-q", dump, store, "--overwrite", needles=named)
+        refuse(capsys, "depth", "-q", store, "--method", "dff", needles=named)
+        refuse(capsys, "aif", "-q", store, needles=named)
+        refuse(capsys, "register", "-q", store, needles=named)
         assert _tree(store) == before
         # readers need no lock
         assert run_cli("export", store, "--array", "frames", "--out", workspace / "f.npy") == 0
         capsys.readouterr()
     with Holder(store, "dfd ingest"):
-        _refused(capsys, "depth", "-q", store, "--method", "dff", needles=("`dfd ingest`",))
+        refuse(capsys, "depth", "-q", store, "--method", "dff", needles=("`dfd ingest`",))
     assert run_cli("depth", "-q", store, "--method", "dff") == 0
 
 
@@ -162,7 +152,7 @@ def test_two_ingests_into_one_new_store(workspace, capsys):
     new = workspace / "new.zarr"
     with Holder(new, "new"):
         partial = _tree(workspace / "new.zarr.partial")
-        _refused(capsys, "ingest", "-q", workspace / "dump", new, needles=("`dfd ingest`",))
+        refuse(capsys, "ingest", "-q", workspace / "dump", new, needles=("`dfd ingest`",))
         assert _tree(workspace / "new.zarr.partial") == partial
     # the holder died: its partial store is stale and the next ingest replaces it
     assert run_cli("ingest", "-q", workspace / "dump", new) == 0
@@ -215,8 +205,8 @@ def test_a_full_disk_during_ingest_leaves_nothing(small_dump, tmp_path, capsys, 
         return real_put(path, value, exclusive)
 
     monkeypatch.setattr(local, "_put", put)
-    err = _refused(capsys, "ingest", "-q", small_dump, tmp_path / "s.zarr", "--tile", "16",
-                   needles=("s.zarr", "disk full", "nothing was written"))
+    err = refuse(capsys, "ingest", "-q", small_dump, tmp_path / "s.zarr", "--tile", "16",
+                 needles=("s.zarr", "disk full", "nothing was written"))
     assert "No space" not in err
     time.sleep(0.5)  # anything still in flight would land by now
     assert sorted(p.name for p in tmp_path.iterdir()) == []
@@ -367,6 +357,6 @@ def test_readers_refuse_an_array_that_does_not_match_the_record(workspace, capsy
     meta = json.loads(meta_file.read_text())
     meta["attributes"]["dfd"]["generation"] = "someoneelse"  # swapped in by hand
     meta_file.write_text(json.dumps(meta))
-    _refused(capsys, "export", store, "--array", "confidence", "--out", workspace / "c.npy",
-             needles=("confidence", "does not match"))
+    refuse(capsys, "export", store, "--array", "confidence", "--out", workspace / "c.npy",
+           needles=("confidence", "does not match"))
     assert not (workspace / "c.npy").exists()
