@@ -148,9 +148,7 @@ def depth_stack(
     """:func:`kernels.geometric.reference.depth_stack` on an OpenCL device: the search, the
     window selection, Eq. 29 and the fusion all run in kernels (no pass over the stack on
     the host). ``uint8``, ``uint16`` and ``float32`` frames are read as they are."""
-    check_depth_stack(pairs, depth_maps, bins)
-    fusion = _Fusion(tuple(m.as_row() for m in depth_maps), tuple(sorted(depth_range)),
-                     int(bins), float(min_confidence))
+    fusion = _Fusion.of(pairs, depth_maps, depth_range, bins, min_confidence)
     return _run(frames, scale, pairs, intervals, bank, params, noise_sigma, fusion,
                 keep_pairs, device, threads)
 
@@ -161,6 +159,14 @@ class _Fusion:
     depth_range: tuple[float, float]
     bins: int
     min_confidence: float
+
+    @classmethod
+    def of(cls, pairs: Sequence[tuple[int, int]], depth_maps: Sequence[PairDepthMap],
+           depth_range: tuple[float, float], bins: int, min_confidence: float) -> _Fusion:
+        """The fusion's arguments as the kernels take them (checked against the pairs)."""
+        check_depth_stack(pairs, depth_maps, bins)
+        return cls(tuple(m.as_row() for m in depth_maps), tuple(sorted(depth_range)),
+                   int(bins), float(min_confidence))
 
 
 RAW_TYPES = {np.dtype(np.float32): "float", np.dtype(np.uint16): "ushort",
@@ -187,8 +193,7 @@ def profile_depth_stack(
     stage (``pad``, ``bank``, ``search``: moments and search, ``fuse``), for benchmarks."""
     import pyopencl as cl
 
-    fusion = _Fusion(tuple(m.as_row() for m in depth_maps), tuple(sorted(depth_range)),
-                     int(bins), float(min_confidence))
+    fusion = _Fusion.of(pairs, depth_maps, depth_range, bins, min_confidence)
     ctx, _ = opencl_context(device, threads)
     queue = cl.CommandQueue(ctx, properties=cl.command_queue_properties.PROFILING_ENABLE)
     events: list[tuple[str, Any]] = []
