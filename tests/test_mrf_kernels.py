@@ -7,20 +7,14 @@ from kernels import BackendSpec, get_backend
 from kernels.mrf import reference as mrf
 from kernels.mrf.schedule import Schedule, annealing_buckets
 from kernels.runtime import BackendUnavailable
-from tests.test_mrf_reference import random_model
+from tests.test_mrf_reference import random_model, started_mrf_solve
 
 FAST = ("taichi", "opencl")
 
 
 @pytest.fixture(params=FAST)
 def fast_solve(request):
-    try:
-        solve = get_backend(BackendSpec(request.param)).mrf_solve
-        model = random_model(3, 4, 2)
-        solve(model, mrf.winner_take_all(model), Schedule((), 1))
-    except (BackendUnavailable, ImportError) as e:
-        pytest.skip(reason=f"{request.param} does not start here: {e}")
-    return solve
+    return started_mrf_solve(request.param)
 
 
 CASES = [  # (h, w, levels, seed): sizes that are not multiples of anything

@@ -4,9 +4,11 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
+from kernels import BackendSpec, get_backend
 from kernels.focused_image import focused_image
 from kernels.mrf import reference as mrf
 from kernels.mrf.schedule import BUCKETS_PER_T, Schedule
+from kernels.runtime import BackendUnavailable
 
 
 def random_model(h=19, w=23, levels=9, seed=0, smoothness=3.0, truncation=1.0):
@@ -16,6 +18,19 @@ def random_model(h=19, w=23, levels=9, seed=0, smoothness=3.0, truncation=1.0):
     return mrf.LabelModel(ds, data, mrf.pairwise_table(ds, smoothness, truncation),
                           rng.integers(0, mrf.WEIGHT_ONE + 1, (h, w - 1)).astype(np.int32),
                           rng.integers(0, mrf.WEIGHT_ONE + 1, (h - 1, w)).astype(np.int32))
+
+
+
+def started_mrf_solve(name: str):
+    """``name``'s ``mrf_solve``, run once on a tiny model (start-up, compilation); skips the
+    test where the backend does not start here."""
+    try:
+        solve = get_backend(BackendSpec(name)).mrf_solve
+        model = random_model(3, 4, 2)
+        solve(model, mrf.winner_take_all(model), Schedule((), 1))
+    except (BackendUnavailable, ImportError) as e:
+        pytest.skip(reason=f"{name} does not start here: {e}")
+    return solve
 
 
 def direct_energy(model, labels):
