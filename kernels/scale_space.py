@@ -52,7 +52,15 @@ def kernel_variance(kernel: NDArray[np.float64]) -> float:
     return float(np.sum(kernel * x * x))
 
 
-# Far beyond any useful bank (the defaults: 0.5 px, 3.5 sigmas, about 20 levels); past these
+# The defaults, chosen by measuring accuracy against ground truth and `dfd depth` time over a
+# grid of ratios and truncations (`python -m benchmarks.bank_sweep`, benchmarks/BANK.md): a
+# variance ratio of 1.5 and kernels cut at 3σ need about half the taps of 1.25 and 3.5σ, with
+# the same mean RMS over the rendered scenes.
+RATIO = 1.5
+SIGMA_MIN = 0.5
+TRUNCATE = 3.0
+
+# Far beyond any useful bank (the defaults give 16 levels up to a spread of 7.5 px); past these
 # the kernels alone would take more memory than any stack.
 MAX_LEVELS = 1000
 MAX_SIGMA_MIN = 100.0
@@ -68,7 +76,7 @@ class BlurBank:
     """
 
     sigmas: tuple[float, ...]
-    truncate: float = 3.5
+    truncate: float = TRUNCATE
 
     def __post_init__(self) -> None:
         if not self.sigmas or self.sigmas[0] != 0:
@@ -80,9 +88,9 @@ class BlurBank:
     def covering(
         cls,
         max_delta_sigma: float,
-        ratio: float = 1.25,
-        sigma_min: float = 0.5,
-        truncate: float = 3.5,
+        ratio: float = RATIO,
+        sigma_min: float = SIGMA_MIN,
+        truncate: float = TRUNCATE,
     ) -> BlurBank:
         """The smallest geometric ladder whose top variance reaches ``max_delta_sigma²``.
 

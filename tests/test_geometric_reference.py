@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import scipy.stats
 from scipy import ndimage
 
 from kernels.fusion import fuse_pair_depths
@@ -23,8 +24,11 @@ def test_bank_levels_are_labelled_by_their_true_variance():
         kern = bank.kernels[k]
         assert kern.sum() == pytest.approx(1.0)
         assert bank.variances[k] == pytest.approx(kernel_variance(kern))
-    # large kernels are close to their nominal variance, small ones shrink
-    assert bank.variances[-1] / bank.sigmas[-1] ** 2 == pytest.approx(1.0, abs=0.01)
+    # large kernels are close to the variance of a Gaussian cut at their radius (0.98 σ² at the
+    # default cut of 3σ), small ones shrink further
+    cut = bank.radii[-1] / bank.sigmas[-1]
+    assert bank.variances[-1] / bank.sigmas[-1] ** 2 == pytest.approx(
+        scipy.stats.truncnorm(-cut, cut).var(), abs=0.01)
     assert bank.variances[1] < bank.sigmas[1] ** 2
 
 

@@ -25,7 +25,7 @@ from kernels.mrf.reference import MRFParams
 from kernels.optics import BLUR_DEPTH_MODELS
 from kernels.propagation import PropagationParams
 from kernels.registration import RegistrationParams
-from kernels.scale_space import BlurBank
+from kernels.scale_space import RATIO, SIGMA_MIN, TRUNCATE, BlurBank
 from kernels.stereo.reference import StereoParams
 from kernels.structured_light.reference import FitParams
 
@@ -128,9 +128,9 @@ class ScheduleConfig:
 class GeometricConfig(GeometricParams):
     """``[geometric]``: the Δσ search (§2.2), its blur bank, and what the method keeps."""
 
-    bank_ratio: float = 1.25
-    sigma_min: float = 0.5
-    truncate: float = 3.5
+    bank_ratio: float = RATIO
+    sigma_min: float = SIGMA_MIN
+    truncate: float = TRUNCATE
     keep_intermediates: bool = False
     tile: int = 2048
     reference_tile: int = 1024
