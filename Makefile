@@ -11,7 +11,11 @@ export DFD_CACHE_DIR ?= $(CURDIR)/.cache
 .PHONY: setup test test-fast demo accuracy bench bench-e2e bench-scaling bench-mesh bench-real bench-all \
 	big-scan big-run real lint clean datasets dataset report
 
+# Also the bytecode of the project's own modules (pip compiles only what it installs; where
+# PYTHONDONTWRITEBYTECODE is set, as on our build machines, Python would otherwise compile every
+# module again at each start: 0.1 s per command). Only changed files are compiled again.
 setup: $(STAMP)
+	@$(PY) -m compileall -q pipeline kernels benchmarks
 
 # open3d-cpu links libusb-1.0; a fresh Debian has no copy, so install it with apt when root.
 # The report's browser test drives Debian's chromium (Playwright cannot download its own here).

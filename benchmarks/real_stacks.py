@@ -356,7 +356,7 @@ def run_speed(args: argparse.Namespace) -> dict[str, Any]:
     def register() -> np.ndarray:
         res = rg.register_stack(frames, rg.RegistrationParams())
         crop = rg.common_crop(res.transforms, frames.shape[1:])
-        return np.stack([rg.registered_frame(f, m, crop, cv2.INTER_CUBIC)
+        return np.stack([rg.registered_frame(f, m, crop, "cubic")
                          for f, m in zip(frames, res.transforms, strict=True)])
 
     t_reg, reg = _best(register, reps)

@@ -64,12 +64,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
-import cv2
+import lazy_loader
 import numpy as np
 from numpy.typing import NDArray
 
 from kernels.noise import NoiseModel
 from kernels.scale_space import gaussian_kernel
+
+cv2 = lazy_loader.load("cv2")  # imported on first use: most commands never call it
 
 FloatArray = NDArray[np.float32]
 
@@ -200,8 +202,8 @@ def focus_measure_reference(image: NDArray, measure: str, sigma: float) -> NDArr
 
 
 # --- OpenCV implementation ------------------------------------------------------------------
+# Edges are cv2.BORDER_REFLECT: half-sample symmetric, like np.pad(mode="symmetric").
 
-_BORDER = cv2.BORDER_REFLECT  # half-sample symmetric, like np.pad(mode="symmetric")
 _D2 = np.array([[1.0, -2.0, 1.0]], np.float32)
 
 
@@ -209,19 +211,24 @@ def _window(x: FloatArray, sigma: float) -> FloatArray:
     k = window_kernel(sigma).astype(np.float32)
     if len(k) == 1:
         return x
-    return cv2.sepFilter2D(x, cv2.CV_32F, k, k, borderType=_BORDER)
+    return _separable(x, k, k)
+
+
+def _separable(x: FloatArray, kx: NDArray, ky: NDArray) -> FloatArray:
+    """``kx`` along x, then ``ky`` along y."""
+    return cv2.sepFilter2D(x, cv2.CV_32F, kx, ky, borderType=cv2.BORDER_REFLECT)
 
 
 def focus_measure(image: NDArray, measure: str, sigma: float) -> FloatArray:
     """One frame's focus map (float32), equal to :func:`focus_measure_reference`."""
     img = np.ascontiguousarray(image, dtype=np.float32)
     if measure == "sml":
-        dxx = cv2.filter2D(img, cv2.CV_32F, _D2, borderType=_BORDER)
-        dyy = cv2.filter2D(img, cv2.CV_32F, _D2.T, borderType=_BORDER)
+        dxx = cv2.filter2D(img, cv2.CV_32F, _D2, borderType=cv2.BORDER_REFLECT)
+        dyy = cv2.filter2D(img, cv2.CV_32F, _D2.T, borderType=cv2.BORDER_REFLECT)
         return _window(cv2.add(cv2.absdiff(dxx, 0), cv2.absdiff(dyy, 0)), sigma)
     if measure == "tenengrad":
-        gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, borderType=_BORDER)
-        gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, borderType=_BORDER)
+        gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, borderType=cv2.BORDER_REFLECT)
+        gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_REFLECT)
         return _window(cv2.add(cv2.multiply(gx, gx), cv2.multiply(gy, gy)), sigma)
     if measure == "variance":
         mean = _window(img, sigma)
@@ -465,9 +472,9 @@ def evidence_offset(frames: NDArray, argmax: NDArray, measure: str,
         if not here.any():
             continue
         m = focus_measure(frames[i], measure, 0.0)
-        total = np.maximum(cv2.sepFilter2D(m, cv2.CV_32F, k, k, borderType=_BORDER), 1e-30)
-        dx[here] = (cv2.sepFilter2D(m, cv2.CV_32F, moment, k, borderType=_BORDER) / total)[here]
-        dy[here] = (cv2.sepFilter2D(m, cv2.CV_32F, k, moment, borderType=_BORDER) / total)[here]
+        total = np.maximum(_separable(m, k, k), 1e-30)
+        dx[here] = (_separable(m, moment, k) / total)[here]
+        dy[here] = (_separable(m, k, moment) / total)[here]
     return np.hypot(dx, dy)
 
 
@@ -483,8 +490,9 @@ def laplacian_argmax(frames: NDArray, radius: int = 2) -> NDArray[np.intp]:
     best = None
     index = np.zeros(np.asarray(frames).shape[1:], np.intp)
     for i, frame in enumerate(frames):
-        lap = np.abs(cv2.Laplacian(np.float32(frame), cv2.CV_32F, ksize=1, borderType=_BORDER))
-        f = cv2.boxFilter(lap, cv2.CV_32F, (k, k), normalize=True, borderType=_BORDER)
+        lap = np.abs(cv2.Laplacian(np.float32(frame), cv2.CV_32F, ksize=1,
+                                   borderType=cv2.BORDER_REFLECT))
+        f = cv2.boxFilter(lap, cv2.CV_32F, (k, k), normalize=True, borderType=cv2.BORDER_REFLECT)
         if best is None:
             best = f
         else:

@@ -5,6 +5,8 @@ intensity, as shot noise does (:func:`stack_noise_model`)."""
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,7 +54,9 @@ def stack_noise_sigma(frames: NDArray, max_side: int = 1024) -> float:
     _, h, w = frames.shape
     y0, x0 = max(0, (h - max_side) // 2), max(0, (w - max_side) // 2)
     crop = frames[:, y0 : y0 + max_side, x0 : x0 + max_side]
-    return min(noise_sigma(f) for f in crop)
+    # frames in parallel: NumPy releases the GIL in the filtering
+    with ThreadPoolExecutor(min(len(crop), os.cpu_count() or 1) or 1) as pool:
+        return min(pool.map(noise_sigma, crop))
 
 
 @dataclass(frozen=True)

@@ -44,10 +44,12 @@ import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
-import cv2
+import lazy_loader
 import numpy as np
 import scipy
 from numpy.typing import NDArray
+
+cv2 = lazy_loader.load("cv2")  # imported on first use: most commands never call it
 
 MODELS = ("translation", "scale", "similarity", "affine")
 FAILED = 3.0  # pair residual beyond which a pair counts as not matched
@@ -208,11 +210,13 @@ def pyramid(image: NDArray, min_side: int) -> list[NDArray[np.float32]]:
 
 
 def warp(image: NDArray, m: NDArray, shape: tuple[int, int] | None = None,
-         interpolation: int = cv2.INTER_LINEAR) -> NDArray:
-    """``image(M·p)`` on a grid of ``shape`` (default: the image's); outside is 0."""
+         interpolation: str = "linear") -> NDArray:
+    """``image(M·p)`` on a grid of ``shape`` (default: the image's); outside is 0.
+    ``interpolation``: ``linear`` or ``cubic``."""
     h, w = image.shape[:2] if shape is None else shape
+    flags = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC}[interpolation]
     return cv2.warpAffine(image, np.asarray(m, np.float64), (w, h),
-                          flags=interpolation | cv2.WARP_INVERSE_MAP,
+                          flags=flags | cv2.WARP_INVERSE_MAP,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
@@ -633,7 +637,7 @@ def common_crop(transforms: NDArray, shape: tuple[int, int]) -> tuple[slice, sli
 
 
 def registered_frame(frame: NDArray, transform: NDArray, crop: tuple[slice, slice],
-                     interpolation: int = cv2.INTER_LINEAR) -> NDArray:
+                     interpolation: str = "linear") -> NDArray:
     """``frame(M·p)`` for ``p`` in the crop of the reference grid, in the frame's dtype
     (grey ``(H, W)`` or colour ``(H, W, C)``)."""
     ys, xs = crop

@@ -1,7 +1,9 @@
 """``dfd depth`` starts without the libraries only other commands need: SciPy's submodules
-(``scipy.ndimage`` alone takes about 0.2 s to import) and Dask (0.1 s; the default ``sync``
-schedule runs without it). Modules import them where they are used (``scipy.ndimage.x``
-through the lazy ``scipy`` package, ``import dask`` in the Dask scheduler)."""
+(``scipy.ndimage`` alone takes about 0.2 s to import), Dask (0.1 s; the default ``sync``
+schedule runs without it) and OpenCV (0.07 s). Modules import them where they are used
+(``scipy.ndimage.x`` through the lazy ``scipy`` package, ``import dask`` in the Dask scheduler,
+``cv2`` through ``lazy_loader``: until first use it is a placeholder, and its submodules such
+as ``cv2.data`` are not loaded)."""
 
 from __future__ import annotations
 
@@ -10,7 +12,8 @@ import sys
 
 DEPTH_PATH = ("pipeline.cli.app", "pipeline.stages.depth", "pipeline.methods.geometric",
               "kernels.geometric.opencl", "kernels.noise")
-HEAVY = ("scipy.ndimage", "scipy.sparse", "scipy.fft", "scipy.special", "scipy.linalg", "dask")
+HEAVY = ("scipy.ndimage", "scipy.sparse", "scipy.fft", "scipy.special", "scipy.linalg", "dask",
+         "cv2.data")
 
 
 def test_the_depth_command_imports_no_heavy_library():

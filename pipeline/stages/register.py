@@ -28,7 +28,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-import cv2
+import lazy_loader
 import numpy as np
 
 from kernels.registration import (
@@ -50,6 +50,8 @@ from pipeline.store.layout import (
     writing,
 )
 from pipeline.store.manifest import StructuredManifest
+
+cv2 = lazy_loader.load("cv2")  # imported on first use: most commands never call it
 
 MIN_SIDE = 8  # phase correlation and the feature search need a few pixels each way
 
@@ -97,13 +99,13 @@ def _run_register(store: Path, config: PipelineConfig, quiet: bool) -> dict[str,
         progress.note(f"warning: the frames share only {hh}×{ww} of {h}×{w} px; "
                       "check the transforms in the `registered` attributes")
 
-    warped = np.stack([registered_frame(data[k], result.transforms[k], crop, cv2.INTER_CUBIC)
+    warped = np.stack([registered_frame(data[k], result.transforms[k], crop, "cubic")
                        for k in range(n)])
     color = None
     src = store_array(group, "color")
     if src is not None:
         color = np.stack([registered_frame(np.asarray(src[k]), result.transforms[k], crop,
-                                           cv2.INTER_CUBIC) for k in range(n)])
+                                           "cubic") for k in range(n)])
     progress.advance()
 
     chunk = int(frames.chunks[-1])
