@@ -39,14 +39,14 @@ import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
-import lazy_loader
 import numpy as np
 import pywt
 from numpy.typing import NDArray
 
 from kernels.focus import laplacian_argmax
+from kernels.lazy_import import LazyModule
 
-cv2 = lazy_loader.load("cv2")  # imported on first use: most commands never call it
+cv2 = LazyModule("cv2")  # imported on first use: most commands never call it
 
 FloatArray = NDArray[np.float32]
 

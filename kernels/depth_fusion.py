@@ -52,13 +52,13 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import lazy_loader
 import numpy as np
 from numpy.typing import NDArray
 
 from kernels.focus import MEASURES, focus_measure
+from kernels.lazy_import import LazyModule
 
-cv2 = lazy_loader.load("cv2")  # imported on first use: most commands never call it
+cv2 = LazyModule("cv2")  # imported on first use: most commands never call it
 
 FloatArray = NDArray[np.float32]
 NEARER = ("smaller", "larger")

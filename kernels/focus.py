@@ -64,14 +64,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
-import lazy_loader
 import numpy as np
 from numpy.typing import NDArray
 
+from kernels.lazy_import import LazyModule
 from kernels.noise import NoiseModel
 from kernels.scale_space import gaussian_kernel
 
-cv2 = lazy_loader.load("cv2")  # imported on first use: most commands never call it
+cv2 = LazyModule("cv2")  # imported on first use: most commands never call it
 
 FloatArray = NDArray[np.float32]
 

@@ -44,12 +44,13 @@ import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
-import lazy_loader
 import numpy as np
 import scipy
 from numpy.typing import NDArray
 
-cv2 = lazy_loader.load("cv2")  # imported on first use: most commands never call it
+from kernels.lazy_import import LazyModule
+
+cv2 = LazyModule("cv2")  # imported on first use: most commands never call it
 
 MODELS = ("translation", "scale", "similarity", "affine")
 FAILED = 3.0  # pair residual beyond which a pair counts as not matched

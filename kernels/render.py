@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import math
 
-import lazy_loader
 import numpy as np
 from numpy.typing import NDArray
 
-cv2 = lazy_loader.load("cv2")  # imported on first use: most commands never call it
+from kernels.lazy_import import LazyModule
+
+cv2 = LazyModule("cv2")  # imported on first use: most commands never call it
 
 
 def _spread_ladder(max_sigma: float) -> NDArray[np.float64]:

@@ -23,14 +23,14 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import lazy_loader
 import numpy as np
 from numpy.typing import NDArray
 
+from kernels.lazy_import import LazyModule
 from kernels.optics import FOCUS_SIDES, FocusedLens
 from kernels.render import defocus, gaussian_blur, sensor_noise
 
-cv2 = lazy_loader.load("cv2")  # imported on first use: most commands never call it
+cv2 = LazyModule("cv2")  # imported on first use: most commands never call it
 
 FloatArray = NDArray[np.float32]
 SHAPES = ("rectangle", "ellipse", "polygon")

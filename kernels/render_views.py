@@ -33,14 +33,14 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import lazy_loader
 import numpy as np
 from numpy.typing import NDArray
 
+from kernels.lazy_import import LazyModule
 from kernels.optics import ThinLens, depth_from_disparity
 from kernels.render import defocus, sensor_noise
 
-cv2 = lazy_loader.load("cv2")  # imported on first use: most commands never call it
+cv2 = LazyModule("cv2")  # imported on first use: most commands never call it
 
 VIEWS = ("left", "center", "right")
 VIEW_SIGN = {"left": -1, "center": 0, "right": 1}

@@ -2,8 +2,8 @@
 (``scipy.ndimage`` alone takes about 0.2 s to import), Dask (0.1 s; the default ``sync``
 schedule runs without it) and OpenCV (0.07 s). Modules import them where they are used
 (``scipy.ndimage.x`` through the lazy ``scipy`` package, ``import dask`` in the Dask scheduler,
-``cv2`` through ``lazy_loader``: until first use it is a placeholder, and its submodules such
-as ``cv2.data`` are not loaded)."""
+``cv2`` through :class:`kernels.lazy_import.LazyModule`: until first use nothing of OpenCV is
+loaded, and ``cv2.data`` is one of the submodules its import brings)."""
 
 from __future__ import annotations
 

@@ -52,11 +52,12 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import lazy_loader
 import numpy as np
 from numpy.typing import NDArray
 
-cv2 = lazy_loader.load("cv2")  # imported on first use: most commands never call it
+from kernels.lazy_import import LazyModule
+
+cv2 = LazyModule("cv2")  # imported on first use: most commands never call it
 
 IntArray = NDArray[np.int32]
 

@@ -18,13 +18,13 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import lazy_loader
 import numpy as np
 from numpy.typing import NDArray
 
+from kernels.lazy_import import LazyModule
 from pipeline.errors import InputError
 
-cv2 = lazy_loader.load("cv2")  # imported on first use: most commands never call it
+cv2 = LazyModule("cv2")  # imported on first use: most commands never call it
 
 SCENES = ("gradient", "staircase", "dome", "waves", "flat")
 SAMPLES = ("gravel", "brick", "grass", "camera", "moon", "astronaut", "coffee", "rocket",

@@ -28,9 +28,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-import lazy_loader
 import numpy as np
 
+from kernels.lazy_import import LazyModule
 from kernels.registration import (
     common_crop,
     register_stack,
@@ -51,7 +51,7 @@ from pipeline.store.layout import (
 )
 from pipeline.store.manifest import StructuredManifest
 
-cv2 = lazy_loader.load("cv2")  # imported on first use: most commands never call it
+cv2 = LazyModule("cv2")  # imported on first use: most commands never call it
 
 MIN_SIDE = 8  # phase correlation and the feature search need a few pixels each way
 
