@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 OUT ?= out
 export DFD_CACHE_DIR ?= $(CURDIR)/.cache
 
-.PHONY: setup test test-fast demo accuracy bench bench-e2e bench-scaling bench-mesh bench-real bench-all \
+.PHONY: setup test test-fast demo accuracy bench bench-e2e bench-bank bench-scaling bench-mesh bench-real bench-all \
 	big-scan big-run real lint clean datasets dataset report
 
 # Also the bytecode of the project's own modules (pip compiles only what it installs; where
@@ -91,6 +91,11 @@ E2E_ARGS ?=
 bench-e2e: setup
 	$(PY) -m benchmarks.e2e $(E2E_ARGS)
 
+# The blur bank's ratio and cut against accuracy (14 scenes) and `dfd depth` time (2048²);
+# writes benchmarks/BANK.md and benchmarks/bank_sweep.png.
+bench-bank: setup
+	$(PY) -m benchmarks.bank_sweep
+
 # Chunked vs in-memory throughput, workers, tile size; writes benchmarks/SCALING.md.
 bench-scaling: setup
 	$(PY) -m benchmarks.scaling
@@ -107,7 +112,7 @@ bench-real: setup
 # Every kernel benchmark and accuracy table, one after the other (never in parallel: they time).
 # The large scan (`make big-run`, benchmarks/LARGE.md) is not in it.
 bench-all: setup
-	$(MAKE) --no-print-directory -j1 bench bench-e2e accuracy bench-scaling bench-mesh bench-real
+	$(MAKE) --no-print-directory -j1 bench bench-e2e bench-bank accuracy bench-scaling bench-mesh bench-real
 
 # Dataset runs (README "Dataset runs"): one descriptor per dataset in datasets/, one output
 # folder per dataset in out/datasets/. `dfd run` skips every step whose inputs and parameters

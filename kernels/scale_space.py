@@ -53,9 +53,9 @@ def kernel_variance(kernel: NDArray[np.float64]) -> float:
 
 
 # The defaults, chosen by measuring accuracy against ground truth and `dfd depth` time over a
-# grid of ratios and truncations (`python -m benchmarks.bank_sweep`, benchmarks/BANK.md): a
-# variance ratio of 1.5 and kernels cut at 3σ need about half the taps of 1.25 and 3.5σ, with
-# the same mean RMS over the rendered scenes.
+# grid of ratios and truncations (`make bench-bank`, benchmarks/BANK.md): a variance ratio of
+# 1.5 and kernels cut at 3σ need about half the taps of 1.25 and 3.5σ, with the same mean RMS
+# over the rendered scenes.
 RATIO = 1.5
 SIGMA_MIN = 0.5
 TRUNCATE = 3.0
