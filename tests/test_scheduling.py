@@ -92,6 +92,25 @@ def test_conflicting_cluster_options_are_refused():
                               ("schedule", "scheduler_file", "--scheduler-file", "f.json")])
 
 
+def test_float_outputs_are_shuffled_and_read_back_exactly(tiled, tmp_path):
+    from pipeline.store.layout import OutputSpec
+
+    store = _fresh(tiled[0], tmp_path)
+    staged = StagedOutputs(store, "probe", [OutputSpec("x", (96, 96)),
+                                            OutputSpec("n", (96, 96), "uint16", 0)], 48, {}, False)
+    rng = np.random.default_rng(3)
+    x = rng.normal(0.2, 0.05, (96, 96)).astype(np.float32)
+    x[5:9, 7] = np.nan
+    n = rng.integers(0, 65535, (96, 96), dtype=np.uint16)
+    staged.write_tile((0, 0), (slice(0, 96), slice(0, 96)), {"x": x, "n": n})
+    codecs = {name: [type(c).__name__ for c in a.metadata.codecs]
+              for name, a in staged._arrays.items()}
+    assert codecs == {"x": ["BytesCodec", "BloscCodec"], "n": ["BytesCodec", "ZstdCodec"]}
+    np.testing.assert_array_equal(staged._arrays["x"][...], x)  # lossless, NaN included
+    np.testing.assert_array_equal(staged._arrays["n"][...], n)
+    staged.close()
+
+
 def test_unaligned_tile_write_is_an_error(tiled, tmp_path):
     from pipeline.store.layout import OutputSpec
 
