@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import sys
 import threading
+import types
 
 from kernels.lazy_import import LazyModule
 
@@ -20,25 +21,32 @@ def test_the_module_is_imported_on_first_use_only(tmp_path, monkeypatch):
 
 
 def test_a_first_use_from_many_threads_sees_the_whole_module(tmp_path, monkeypatch):
-    # the import takes a while, so every thread asks while it runs; importlib.util.LazyLoader
-    # (and lazy_loader) fail this on Python 3.11: the waiting threads see no VALUE yet
-    (tmp_path / "dfd_lazy_slow.py").write_text("import time\ntime.sleep(0.2)\nVALUE = 42\n")
+    # the import waits at a gate that opens only once every thread is about to read, so the
+    # reads meet a running import; importlib.util.LazyLoader (and lazy_loader) fail this on
+    # Python 3.11: the threads that do not run the import see no VALUE yet
+    gate = types.SimpleNamespace(opened=threading.Event())
+    monkeypatch.setitem(sys.modules, "dfd_lazy_gate", gate)
+    (tmp_path / "dfd_lazy_gated.py").write_text(
+        "import dfd_lazy_gate\ndfd_lazy_gate.opened.wait()\nVALUE = 42\n")
     monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.delitem(sys.modules, "dfd_lazy_slow", raising=False)
-    slow = LazyModule("dfd_lazy_slow")
-    start = threading.Barrier(8)
+    monkeypatch.delitem(sys.modules, "dfd_lazy_gated", raising=False)
+    gated = LazyModule("dfd_lazy_gated")
+    ready = [threading.Event() for _ in range(8)]
     seen: list[object] = []
 
-    def use() -> None:
-        start.wait()
+    def use(i: int) -> None:
+        ready[i].set()
         try:
-            seen.append(slow.VALUE)
+            seen.append(gated.VALUE)
         except AttributeError as e:
             seen.append(e)
 
-    threads = [threading.Thread(target=use) for _ in range(8)]
+    threads = [threading.Thread(target=use, args=(i,)) for i in range(8)]
     for t in threads:
         t.start()
+    for r in ready:
+        r.wait()
+    gate.opened.set()
     for t in threads:
         t.join()
     assert seen == [42] * 8, seen
